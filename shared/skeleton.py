@@ -1,0 +1,123 @@
+"""The LSP-14 skeleton: joint order, bones, left/right permutation and mappings.
+
+Every pose in the system is expressed in LSP-14 order (see ``JOINTS``). Left
+and right are the person's own. Source skeletons map to LSP-14 through the
+explicit tables below; nothing in the code assumes an index silently.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+JOINTS: tuple[str, ...] = (
+    "r_ankle", "r_knee", "r_hip", "l_hip", "l_knee", "l_ankle",
+    "r_wrist", "r_elbow", "r_shoulder", "l_shoulder", "l_elbow", "l_wrist",
+    "neck", "head_top",
+)
+NUM_JOINTS = len(JOINTS)
+JOINT_INDEX: dict[str, int] = {name: i for i, name in enumerate(JOINTS)}
+
+#: Kinematic tree (13 edges, 14 joints): defines "directly connected" in Eq. 2.
+#: The hips hang from the shoulders of the same side, the shoulders from the neck.
+BONES: tuple[tuple[int, int], ...] = tuple(
+    (JOINT_INDEX[a], JOINT_INDEX[b]) for a, b in (
+        ("r_ankle", "r_knee"), ("r_knee", "r_hip"), ("r_hip", "r_shoulder"),
+        ("l_ankle", "l_knee"), ("l_knee", "l_hip"), ("l_hip", "l_shoulder"),
+        ("r_wrist", "r_elbow"), ("r_elbow", "r_shoulder"), ("r_shoulder", "neck"),
+        ("l_wrist", "l_elbow"), ("l_elbow", "l_shoulder"), ("l_shoulder", "neck"),
+        ("neck", "head_top"),
+    )
+)
+
+#: Segments drawn for a person (the bones plus the pelvis line).
+LIMBS: tuple[tuple[int, int], ...] = BONES + ((JOINT_INDEX["r_hip"], JOINT_INDEX["l_hip"]),)
+
+#: NEIGHBOURS[j]: joints directly connected to j in the kinematic tree.
+NEIGHBOURS: tuple[tuple[int, ...], ...] = tuple(
+    tuple(sorted({b for a, b in BONES if a == j} | {a for a, b in BONES if b == j}))
+    for j in range(NUM_JOINTS)
+)
+
+#: FLIP_PERM[j]: the joint that j becomes in a mirrored image (left <-> right).
+FLIP_PERM: np.ndarray = np.array(
+    [JOINT_INDEX[n.replace("r_", "\0").replace("l_", "r_").replace("\0", "l_")] for n in JOINTS],
+    dtype=np.intp,
+)
+
+TORSO_JOINTS: tuple[int, ...] = tuple(JOINT_INDEX[n] for n in ("r_hip", "l_hip", "r_shoulder", "l_shoulder"))
+
+#: The 13 joints the paper evaluates on (all but the neck).
+EVAL_JOINTS: tuple[int, ...] = tuple(i for i, n in enumerate(JOINTS) if n != "neck")
+
+#: Joint groups of the paper's Table 4, in its column order.
+JOINT_GROUPS: dict[str, tuple[int, ...]] = {
+    group: tuple(JOINT_INDEX[n] for n in names) for group, names in (
+        ("feet", ("r_ankle", "l_ankle")),
+        ("knees", ("r_knee", "l_knee")),
+        ("hips", ("r_hip", "l_hip")),
+        ("hands", ("r_wrist", "l_wrist")),
+        ("elbows", ("r_elbow", "l_elbow")),
+        ("shoulders", ("r_shoulder", "l_shoulder")),
+        ("head", ("head_top",)),
+    )
+}
+
+# --- Mapping tables: LSP joint name -> index in the source skeleton. -------------
+
+#: Human3.6M 32-joint MoCap skeleton (see ../shared/data/README.md).
+H36M_TO_LSP: dict[str, int] = {
+    "r_ankle": 3, "r_knee": 2, "r_hip": 1, "l_hip": 6, "l_knee": 7, "l_ankle": 8,
+    "r_wrist": 27, "r_elbow": 26, "r_shoulder": 25, "l_shoulder": 17, "l_elbow": 18,
+    "l_wrist": 19, "neck": 13, "head_top": 15,
+}
+
+#: MPII 16 joints (MMPose order). LSP "neck" is MPII "upper_neck".
+MPII_TO_LSP: dict[str, int] = {
+    "r_ankle": 0, "r_knee": 1, "r_hip": 2, "l_hip": 3, "l_knee": 4, "l_ankle": 5,
+    "r_wrist": 10, "r_elbow": 11, "r_shoulder": 12, "l_shoulder": 13, "l_elbow": 14,
+    "l_wrist": 15, "neck": 8, "head_top": 9,
+}
+
+#: COCO 17 keypoints. COCO has no neck nor head top: sources.py derives the neck
+#: as the shoulder midpoint and the head top from the face keypoints.
+COCO_TO_LSP: dict[str, int] = {
+    "r_ankle": 16, "r_knee": 14, "r_hip": 12, "l_hip": 11, "l_knee": 13, "l_ankle": 15,
+    "r_wrist": 10, "r_elbow": 8, "r_shoulder": 6, "l_shoulder": 5, "l_elbow": 7,
+    "l_wrist": 9,
+}
+COCO_KEYPOINTS: tuple[str, ...] = (
+    "nose", "l_eye", "r_eye", "l_ear", "r_ear", "l_shoulder", "r_shoulder",
+    "l_elbow", "r_elbow", "l_wrist", "r_wrist", "l_hip", "r_hip", "l_knee",
+    "r_knee", "l_ankle", "r_ankle",
+)
+
+
+def table_to_indices(table: dict[str, int]) -> np.ndarray:
+    """Turn a complete ``{lsp_name: source_index}`` table into a (14,) index array.
+
+    Raises KeyError naming the missing LSP joints when the table is incomplete.
+    """
+    missing = [n for n in JOINTS if n not in table]
+    if missing:
+        raise KeyError(f"mapping table lacks LSP joints {missing}")
+    return np.array([table[n] for n in JOINTS], dtype=np.intp)
+
+
+def torso_centre(poses: np.ndarray) -> np.ndarray:
+    """Mean of both hips and both shoulders.
+
+    poses: (..., 14, D) in any unit. Returns (..., D) in the same unit.
+    """
+    assert poses.shape[-2] == NUM_JOINTS, poses.shape
+    return poses[..., TORSO_JOINTS, :].mean(axis=-2)
+
+
+def flip_joints(values: np.ndarray, axis: int = -2) -> np.ndarray:
+    """Reorder per-joint values so that left and right swap names.
+
+    values: an array whose ``axis`` has length 14, e.g. (N, 14, 2) poses with
+    axis=-2 or (N, 14) visibility with axis=-1. Only the labels move:
+    coordinates are not mirrored here (see ``sources.mirror_pose``).
+    """
+    assert values.shape[axis] == NUM_JOINTS, values.shape
+    return np.take(values, FLIP_PERM, axis=axis)
