@@ -162,5 +162,5 @@ def view_pose(pose_world: np.ndarray, azimuth_deg: float, elevation_deg: float,
     affine = box_to_crop_affine(*normalisation_box(raw_2d))
     scale = affine[0, 0]
     camera = Camera(float(azimuth_deg), float(elevation_deg), float(distance_mm),
-                    RAW_FOCAL_PX * scale, float(affine[0, 2]), float(affine[1, 2]))
+                    float(RAW_FOCAL_PX * scale), float(affine[0, 2]), float(affine[1, 2]))
     return pose_3d, project_points(pose_3d, camera), camera
