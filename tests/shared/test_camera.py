@@ -1,0 +1,87 @@
+import numpy as np
+import pytest
+
+from shared import camera as cam
+from shared.errors import InvalidInputError, ShapeError
+from shared.skeleton import torso_centre
+
+
+def _pose(seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.normal(size=(14, 3)) * 300 + [100, -50, 900]
+
+
+def test_rotation_is_proper_and_known_at_zero():
+    r = cam.rotation_world_to_camera(0.0, 0.0)
+    # World up (+z) is camera up (-y); world +y is the viewing direction (+z).
+    assert np.allclose(r @ [0, 0, 1], [0, -1, 0])
+    assert np.allclose(r @ [0, 1, 0], [0, 0, 1])
+    for a, e in [(37.0, -20.0), (200.0, 45.0)]:
+        r = cam.rotation_world_to_camera(a, e)
+        assert np.allclose(r @ r.T, np.eye(3)) and np.isclose(np.linalg.det(r), 1.0)
+
+
+def test_elevation_looks_down():
+    # A camera above the person (e > 0) sees the head higher in the image than at e = 0,
+    # and the optical axis points down: world down (-z) has a positive camera z part.
+    r = cam.rotation_world_to_camera(0.0, 30.0)
+    assert (r @ [0, 0, -1])[2] == pytest.approx(np.sin(np.deg2rad(30)))
+
+
+def test_project_points_known_answer():
+    c = cam.Camera(0, 0, distance_mm=1000.0, focal_px=500.0, cx=110.0, cy=100.0)
+    uv = cam.project_points(np.array([[100.0, -200.0, 0.0], [0.0, 0.0, 1000.0]]), c)
+    assert np.allclose(uv, [[160.0, 0.0], [110.0, 100.0]])
+
+
+def test_view_pose_round_trip_and_box():
+    pose_3d, pose_2d, c = cam.view_pose(_pose(), 123.0, -30.0, 6000.0)
+    assert pose_3d.shape == (14, 3) and pose_2d.shape == (14, 2)
+    assert np.allclose(torso_centre(pose_3d), 0.0, atol=1e-9)
+    assert np.abs(cam.project_points(pose_3d, cam.Camera.from_dict(c.to_dict())) - pose_2d).max() < 1e-9
+    # The DESIGN box: the joints' bounding box is centred, its longer side is 220 / 1.4.
+    lo, hi = pose_2d.min(0), pose_2d.max(0)
+    assert np.allclose((lo + hi) / 2, 110.0)
+    assert np.max(hi - lo) == pytest.approx(220 / 1.4)
+
+
+def test_view_pose_preserves_lengths():
+    pose = _pose(3)
+    pose_3d, _, _ = cam.view_pose(pose, 10.0, 44.0, 5000.0)
+    d0 = np.linalg.norm(pose[:, None] - pose[None], axis=-1)
+    d1 = np.linalg.norm(pose_3d[:, None] - pose_3d[None], axis=-1)
+    assert np.allclose(d0, d1)
+
+
+def test_sample_views_ranges():
+    az, el, dist = cam.sample_views(np.random.default_rng(0), 5000)
+    assert az.min() >= 0 and az.max() < 360 and el.min() >= -45 and el.max() <= 45
+    assert dist.min() >= cam.DISTANCE_RANGE_MM[0] and dist.max() <= cam.DISTANCE_RANGE_MM[1]
+
+
+def test_normalisation_box_uses_visible_joints_only():
+    p = np.zeros((14, 2))
+    p[:, 0] = np.arange(14) * 10.0
+    vis = np.zeros(14, bool)
+    vis[[2, 4]] = True
+    assert cam.normalisation_box(p, vis) == pytest.approx((30.0, 0.0, 28.0))
+
+
+def test_crop_to_box_maps_points_like_the_affine():
+    image = np.zeros((300, 400, 3), np.uint8)
+    image[150, 200] = 255
+    crop = cam.crop_to_box(image, 200.0, 150.0, 220.0)
+    assert crop.shape == (220, 220, 3) and crop[110, 110].max() == 255
+    a = cam.box_to_crop_affine(200.0, 150.0, 220.0)
+    assert np.allclose(cam.apply_affine(np.array([200.0, 150.0]), a), [110, 110])
+
+
+def test_bad_input():
+    with pytest.raises(ShapeError):
+        cam.view_pose(np.zeros((13, 3)), 0, 0, 5000)
+    bad = _pose()
+    bad[3, 1] = np.nan
+    with pytest.raises(InvalidInputError):
+        cam.view_pose(bad, 0, 0, 5000)
+    with pytest.raises(InvalidInputError):
+        cam.normalisation_box(np.ones((14, 2)))

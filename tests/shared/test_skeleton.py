@@ -1,0 +1,73 @@
+import numpy as np
+import pytest
+
+from shared import skeleton as sk
+
+
+def test_joint_order_is_lsp():
+    assert sk.JOINTS[0] == "r_ankle" and sk.JOINTS[13] == "head_top" and sk.NUM_JOINTS == 14
+    assert sk.JOINT_INDEX["neck"] == 12
+
+
+def test_bones_form_a_tree():
+    assert len(sk.BONES) == sk.NUM_JOINTS - 1
+    # Union-find: every edge joins two different components, so there is no cycle.
+    parent = list(range(sk.NUM_JOINTS))
+
+    def find(a):
+        while parent[a] != a:
+            a = parent[a]
+        return a
+
+    for a, b in sk.BONES:
+        ra, rb = find(a), find(b)
+        assert ra != rb
+        parent[ra] = rb
+    assert len({find(j) for j in range(sk.NUM_JOINTS)}) == 1
+
+
+def test_neighbours_known_answer():
+    assert sk.NEIGHBOURS[sk.JOINT_INDEX["r_knee"]] == (sk.JOINT_INDEX["r_ankle"], sk.JOINT_INDEX["r_hip"])
+    assert sk.NEIGHBOURS[sk.JOINT_INDEX["head_top"]] == (sk.JOINT_INDEX["neck"],)
+
+
+def test_flip_perm_swaps_sides_and_is_an_involution():
+    for j, name in enumerate(sk.JOINTS):
+        other = sk.JOINTS[sk.FLIP_PERM[j]]
+        if name.startswith("r_"):
+            assert other == "l_" + name[2:]
+        elif name.startswith("l_"):
+            assert other == "r_" + name[2:]
+        else:
+            assert other == name
+    assert np.array_equal(sk.FLIP_PERM[sk.FLIP_PERM], np.arange(sk.NUM_JOINTS))
+
+
+def test_flip_joints_on_poses_and_visibility():
+    poses = np.arange(2 * 14 * 2).reshape(2, 14, 2)
+    vis = np.arange(14)[None].repeat(2, 0)
+    assert np.array_equal(sk.flip_joints(sk.flip_joints(poses)), poses)
+    assert sk.flip_joints(vis, axis=-1)[0, 0] == sk.JOINT_INDEX["l_ankle"]
+
+
+def test_torso_centre_known_answer():
+    pose = np.zeros((14, 3))
+    pose[list(sk.TORSO_JOINTS)] = [[0, 0, 0], [4, 0, 0], [0, 8, 0], [4, 8, 4]]
+    assert np.allclose(sk.torso_centre(pose), [2, 4, 1])
+
+
+def test_eval_joints_and_groups():
+    assert len(sk.EVAL_JOINTS) == 13 and sk.JOINT_INDEX["neck"] not in sk.EVAL_JOINTS
+    grouped = sorted(j for g in sk.JOINT_GROUPS.values() for j in g)
+    assert grouped == sorted(sk.EVAL_JOINTS)
+
+
+@pytest.mark.parametrize("table", [sk.H36M_TO_LSP, sk.MPII_TO_LSP])
+def test_complete_tables(table):
+    idx = sk.table_to_indices(table)
+    assert idx.shape == (14,) and len(set(idx.tolist())) == 14
+
+
+def test_incomplete_table_names_missing_joints():
+    with pytest.raises(KeyError, match="neck"):
+        sk.table_to_indices(sk.COCO_TO_LSP)
