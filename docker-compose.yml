@@ -1,0 +1,95 @@
+# Local stack: docker compose up --scale synth-worker=4
+# One-shot training: docker compose --profile train run --rm train fit --shards /shards/demo ...
+name: mocap-synth
+
+x-synth-env: &synth-env
+  SYNTH_REDIS_URL: redis://redis:6379/0
+  SYNTH_DATA_ROOT: /data
+  SYNTH_OUTPUT_ROOT: /shards
+
+services:
+  redis:
+    image: redis:7-alpine
+    command: ["redis-server", "--appendonly", "yes"]
+    volumes:
+      - redis:/data
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      timeout: 3s
+      retries: 10
+
+  synth-api:
+    build:
+      context: .
+      dockerfile: services/synth/Dockerfile
+    command: ["uvicorn", "services.synth.api:app", "--host", "0.0.0.0", "--port", "8001"]
+    environment:
+      <<: *synth-env
+      SYNTH_API_TOKEN: ${SYNTH_API_TOKEN:-}
+    ports:
+      - "8001:8001"
+    volumes:
+      - data:/data
+      - shards:/shards
+    depends_on:
+      redis:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8001/healthz')"]
+      interval: 10s
+      timeout: 3s
+      retries: 5
+
+  synth-worker:
+    build:
+      context: .
+      dockerfile: services/synth/Dockerfile
+    command: ["python", "-m", "services.synth.worker"]
+    environment: *synth-env
+    volumes:
+      - data:/data
+      - shards:/shards
+    depends_on:
+      redis:
+        condition: service_healthy
+    deploy:
+      replicas: 2
+
+  train:
+    profiles: ["train"]
+    build:
+      context: .
+      dockerfile: services/train/Dockerfile
+    environment:
+      TRAIN_REDIS_URL: redis://redis:6379/0
+    volumes:
+      - shards:/shards
+      - models:/models
+    depends_on:
+      redis:
+        condition: service_healthy
+
+  infer:
+    build:
+      context: .
+      dockerfile: services/infer/Dockerfile
+    command: ["uvicorn", "services.infer.app:app", "--host", "0.0.0.0", "--port", "8000"]
+    environment:
+      INFER_MODEL_DIR: ${INFER_MODEL_DIR:-/app/models/default}
+      INFER_INTRA_OP_THREADS: ${INFER_INTRA_OP_THREADS:-2}
+    ports:
+      - "8000:8000"
+    volumes:
+      - models:/models
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz')"]
+      interval: 10s
+      timeout: 3s
+      retries: 5
+
+volumes:
+  redis:
+  data:
+  shards:
+  models:

@@ -1,0 +1,12 @@
+# infer: FastAPI over onnxruntime. No torch, no scikit-learn.
+FROM python:3.11-slim
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1
+WORKDIR /app
+COPY requirements/core.txt requirements/infer.txt requirements/
+RUN pip install --no-cache-dir -r requirements/infer.txt
+COPY shared/ shared/
+COPY services/__init__.py services/
+COPY services/infer/ services/infer/
+COPY models/default/ models/default/
+EXPOSE 8000
+CMD ["uvicorn", "services.infer.app:app", "--host", "0.0.0.0", "--port", "8000"]
