@@ -121,3 +121,50 @@ def flip_joints(values: np.ndarray, axis: int = -2) -> np.ndarray:
     """
     assert values.shape[axis] == NUM_JOINTS, values.shape
     return np.take(values, FLIP_PERM, axis=axis)
+
+
+# --- BVH rigs: LSP joint name -> BVH joint name, per rig. -------------------------
+# mocap.load_bvh uses the first rig whose joints all exist in a file. Per rig:
+# - cmu (CMU Graphics Lab skeleton, ASF converted to BVH): "neck" is the joint
+#   "Neck" (base of the ASF upperneck bone, a few cm above the shoulder joints,
+#   as H3.6M's Neck); "head_top" is the End Site of "Head" (end of the ASF head
+#   bone). Lengths are ASF units: 1 unit = 1/0.45 inch = 56.444 mm.
+# - cc_base (Reallusion iClone / Character Creator rig, root CC_Base_Hip or
+#   RL_BoneRoot): "neck" is CC_Base_NeckTwist01 (base of the neck, about 6 cm
+#   above the shoulder joints). The rig has no head-top joint, nor a usable
+#   End Site, so "head_top" is an End Site added to CC_Base_Head (see
+#   BVH_RIG_ADDED_END_SITES): 12 cm along the head bone's own axis (local +y,
+#   which this rig points from the skull base to the crown), so that it follows
+#   nods and tilts. 12 cm puts the head top as far above the shoulder midpoint,
+#   relative to leg length (median 0.26-0.27 of hip-to-ankle), as in H3.6M
+#   and the CMU rig, which keeps poses from all sources comparable (it sits
+#   about 4 cm above the rig's eyes). Lengths are cm.
+
+#: Suffix of the joint name given to a BVH ``End Site``: ``"Head/end"`` is Head's.
+BVH_END_SITE_SUFFIX = "/end"
+
+BVH_RIGS: dict[str, dict[str, str]] = {
+    "cmu": {
+        "r_ankle": "RightAnkle", "r_knee": "RightKnee", "r_hip": "RightHip",
+        "l_hip": "LeftHip", "l_knee": "LeftKnee", "l_ankle": "LeftAnkle",
+        "r_wrist": "RightWrist", "r_elbow": "RightElbow", "r_shoulder": "RightShoulder",
+        "l_shoulder": "LeftShoulder", "l_elbow": "LeftElbow", "l_wrist": "LeftWrist",
+        "neck": "Neck", "head_top": "Head" + BVH_END_SITE_SUFFIX,
+    },
+    "cc_base": {
+        "r_ankle": "CC_Base_R_Foot", "r_knee": "CC_Base_R_Calf", "r_hip": "CC_Base_R_Thigh",
+        "l_hip": "CC_Base_L_Thigh", "l_knee": "CC_Base_L_Calf", "l_ankle": "CC_Base_L_Foot",
+        "r_wrist": "CC_Base_R_Hand", "r_elbow": "CC_Base_R_Forearm", "r_shoulder": "CC_Base_R_Upperarm",
+        "l_shoulder": "CC_Base_L_Upperarm", "l_elbow": "CC_Base_L_Forearm", "l_wrist": "CC_Base_L_Hand",
+        "neck": "CC_Base_NeckTwist01", "head_top": "CC_Base_Head" + BVH_END_SITE_SUFFIX,
+    },
+}
+
+#: Millimetres per BVH length unit, per rig (the unit is a property of the rig's exporter).
+BVH_RIG_MM_PER_UNIT: dict[str, float] = {"cmu": 25.4 / 0.45, "cc_base": 10.0}
+
+#: End Sites a rig lacks, added before forward kinematics:
+#: rig -> {parent joint: OFFSET (3,) in file units, in the parent's frame}.
+BVH_RIG_ADDED_END_SITES: dict[str, dict[str, tuple[float, float, float]]] = {
+    "cc_base": {"CC_Base_Head": (0.0, 12.0, 0.0)},
+}
