@@ -1,0 +1,138 @@
+"""Training and ONNX inference speed of every architecture on this machine.
+
+    python benchmarks/train_bench.py
+    python benchmarks/train_bench.py --steps 5 --batch-size 16 --num-classes 5000 --threads 2
+
+Per (architecture, head):
+- training images/s: AdamW steps (forward, loss, backward, update) on
+  random 220x220 batches, after one untimed step; torch uses --threads.
+- the data path: images/s of ``ShardStream`` decoding and augmenting a toy
+  shard set (one process, no DataLoader workers), shared by every model.
+- ONNX inference: ``ExportGraph`` (softmax, top-k, class-mean gather) exported
+  as served, run by onnxruntime with --threads intra-op threads at batch 1
+  (p50 latency and images/s) and batch 16 (images/s).
+
+Prints a table, then one JSON line (last line of the output).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run as a script: make the repo's packages importable
+    sys.path.insert(0, str(REPO))
+
+import onnxruntime as ort  # noqa: E402
+import torch  # noqa: E402
+
+from services.train.data import Augment, ShardStream, resolve_shards  # noqa: E402
+from services.train.export import export_onnx  # noqa: E402
+from services.train.fit import batch_loss  # noqa: E402
+from services.train.models import ExportGraph, build_model  # noqa: E402
+from tests.services.train.toydata import write_toy_shards  # noqa: E402
+
+MODELS = (("compact", "classifier"), ("compact", "regressor"), ("alexnet", "classifier"), ("alexnet", "regressor"))
+
+
+def train_speed(arch: str, head: str, k: int, batch: int, steps: int) -> float:
+    torch.manual_seed(0)
+    net = build_model(arch, head, k).train()
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-4)
+    data = {"image": torch.randint(0, 256, (batch, 3, 220, 220), dtype=torch.uint8),
+            "label": torch.randint(0, k, (batch,)), "pose_3d": torch.randn(batch, 14, 3) * 300,
+            "pose_2d": torch.rand(batch, 14, 2) * 220}
+    times = []
+    for i in range(steps + 1):
+        start = time.perf_counter()
+        loss, _ = batch_loss(net, head, data, torch.device("cpu"))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if i:  # the first step allocates and warms up
+            times.append(time.perf_counter() - start)
+    return batch * len(times) / sum(times)
+
+
+def onnx_speed(arch: str, head: str, k: int, threads: int, folder: Path) -> dict:
+    torch.manual_seed(0)
+    net = build_model(arch, head, k).eval()
+    graph = ExportGraph(net) if head == "regressor" else ExportGraph(net, torch.randn(k, 14, 3),
+                                                                     torch.randn(k, 14, 2))
+    path = folder / f"{arch}-{head}.onnx"
+    export_onnx(graph, path)
+    options = ort.SessionOptions()
+    options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(0)
+    out: dict = {"onnx_mb": round(path.stat().st_size / 2 ** 20, 1)}
+    for batch, runs in ((1, 40), (16, 5)):
+        x = rng.uniform(0, 255, (batch, 3, 220, 220)).astype(np.float32)
+        session.run(None, {"image": x})
+        times = []
+        for _ in range(runs):
+            start = time.perf_counter()
+            session.run(None, {"image": x})
+            times.append(time.perf_counter() - start)
+        out[f"b{batch}_images_per_s"] = round(batch / float(np.median(times)), 1)
+        if batch == 1:
+            out["b1_p50_ms"] = round(1000 * float(np.median(times)), 2)
+    path.unlink()
+    return out
+
+
+def data_speed(folder: Path, samples: int) -> float:
+    write_toy_shards(folder, samples, num_shards=2)
+    stream = ShardStream(resolve_shards([folder]), "all", augment=Augment(), shuffle_buffer=32)
+    start = time.perf_counter()
+    n = sum(1 for _ in stream)
+    return n / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=3, help="timed training steps per model")
+    parser.add_argument("--batch-size", type=int, default=16)
+    parser.add_argument("--num-classes", type=int, default=5000, help="K (paper: 5000)")
+    parser.add_argument("--threads", type=int, default=2, help="torch and onnxruntime threads")
+    parser.add_argument("--archs", nargs="+", default=["compact", "alexnet"])
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    warnings.filterwarnings("ignore")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        data_ips = data_speed(Path(tmp) / "shards", 64)
+        for arch, head in MODELS:
+            if arch not in args.archs:
+                continue
+            params = sum(p.numel() for p in build_model(arch, head, args.num_classes).parameters())
+            row = {"arch": arch, "head": head, "params_m": round(params / 1e6, 2),
+                   "train_images_per_s": round(train_speed(arch, head, args.num_classes, args.batch_size,
+                                                           args.steps), 1)}
+            row.update(onnx_speed(arch, head, args.num_classes, args.threads, Path(tmp)))
+            rows.append(row)
+    cpu = platform.processor() or platform.machine()
+    print(f"K = {args.num_classes}, batch {args.batch_size}, {args.threads} threads, {cpu}")
+    print(f"data path (decode + augment, 1 process): {data_ips:.0f} images/s")
+    head = (f"{'model':<22}{'params M':>9}{'train img/s':>12}{'onnx MB':>9}{'b1 p50 ms':>10}{'b1 img/s':>10}"
+            f"{'b16 img/s':>10}")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        print(f"{r['arch'] + '/' + r['head']:<22}{r['params_m']:>9}{r['train_images_per_s']:>12}{r['onnx_mb']:>9}"
+              f"{r['b1_p50_ms']:>10}{r['b1_images_per_s']:>10}{r['b16_images_per_s']:>10}")
+    print(json.dumps({"num_classes": args.num_classes, "batch_size": args.batch_size, "threads": args.threads,
+                      "data_images_per_s": round(data_ips, 1), "models": rows}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""The three services (synth, train, infer): thin shells over the shared core."""

@@ -1,0 +1,121 @@
+"""The training CLI: ``python -m services.train {fit,eval,export}``.
+
+``fit`` takes one option per field of ``config.Settings`` (``--batch-size``,
+``--shards DIR [DIR ...]``, ...); an option not given falls back to the
+environment (``TRAIN_*``) and then to the Settings default, except under
+``--resume``, where it falls back to the resumed run's own settings.
+Domain errors end the command with a one-line message and exit status 2:
+this is the one place the CLI maps them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+import types
+import typing
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from shared.errors import PoseError
+from services.train.config import Settings
+
+
+def _add_settings_options(parser: argparse.ArgumentParser, only: tuple[str, ...] | None = None) -> None:
+    """One option per Settings field, with no default (so that "not given" is visible)."""
+    for name, field in Settings.model_fields.items():
+        if only is not None and name not in only:
+            continue
+        ann = field.annotation
+        kwargs: dict = {"default": argparse.SUPPRESS, "help": field.description or f"default: {field.default}"}
+        args = typing.get_args(ann)
+        if typing.get_origin(ann) is list:
+            kwargs.update(nargs="+", type=args[0])
+        elif typing.get_origin(ann) is typing.Literal:
+            kwargs.update(choices=args)
+        elif typing.get_origin(ann) in (typing.Union, types.UnionType):
+            kwargs["type"] = next(a for a in args if a is not type(None))
+        else:
+            kwargs["type"] = ann
+        parser.add_argument("--" + name.replace("_", "-"), dest=name, **kwargs)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m services.train", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p_fit = sub.add_parser("fit", help="train (or resume) a run")
+    _add_settings_options(p_fit)
+    p_fit.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its checkpoint")
+
+    p_eval = sub.add_parser("eval", help="evaluate a model, a checkpoint and/or the mean-pose baseline")
+    p_eval.add_argument("--model", type=Path, help="model directory (model.onnx + model.json)")
+    p_eval.add_argument("--checkpoint", type=Path, help="a checkpoint.pt (or its run directory)")
+    p_eval.add_argument("--baseline", action="store_true", help="also the training-set mean pose")
+    p_eval.add_argument("--split", choices=("train", "val", "all"), default="val", help="shard split")
+    p_eval.add_argument("--lsp", type=Path, help="a real image set in LSP format (images/ + joints.mat)")
+    p_eval.add_argument("--include-ids", type=Path, help="JSON file: evaluate only these ids")
+    p_eval.add_argument("--out", type=Path, help="write the results as JSON here")
+    _add_settings_options(p_eval, ("shards", "val_fraction", "eval_batch_size", "oracle_k", "device"))
+
+    p_exp = sub.add_parser("export", help="export a checkpoint to model.onnx + model.json")
+    p_exp.add_argument("--checkpoint", type=Path, required=True, help="a checkpoint.pt (or its run directory)")
+    p_exp.add_argument("--out", type=Path, required=True, help="model directory to write")
+    p_exp.add_argument("--metrics", type=Path, help="eval results JSON to put in the card")
+    _add_settings_options(p_exp, ("model_id",))
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    args = vars(build_parser().parse_args(argv))
+    command = shlex.join(["python", "-m", "services.train", *argv])
+    try:
+        return _run(args.pop("command"), args, command)
+    except (PoseError, ValidationError) as e:  # bad data or bad settings: a message, not a traceback
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def _run(name: str, args: dict, command: str) -> int:
+    if name == "fit":
+        from services.train.fit import fit, resume_settings
+
+        resume = args.pop("resume")
+        if resume:
+            settings = resume_settings(args.pop("run_dir", Settings().run_dir), args)
+        else:
+            settings = Settings(**args)
+        result = fit(settings, resume=resume, command=command)
+        print(json.dumps(result.to_dict(), default=str))
+        return 0
+    if name == "eval":
+        from services.train.evaluate import run_eval
+
+        defaults = Settings()
+        report = run_eval(
+            model_dir=args["model"], checkpoint=args["checkpoint"], baseline=args["baseline"],
+            shards=args.get("shards", defaults.shards), split=args["split"],
+            val_fraction=args.get("val_fraction", defaults.val_fraction), lsp=args["lsp"],
+            include_ids=args["include_ids"], out=args["out"],
+            batch_size=args.get("eval_batch_size", defaults.eval_batch_size),
+            k=args.get("oracle_k", defaults.oracle_k),
+            device=args.get("device", defaults.device))
+        print(report["table"])
+        print(json.dumps(report["results"]))
+        return 0
+    from services.train.evaluate import read_metrics
+    from services.train.export import export_model
+
+    metrics = read_metrics(args["metrics"]) if args.get("metrics") else None
+    card = export_model(args["checkpoint"], args["out"], metrics=metrics,
+                        model_id=args.get("model_id", Settings().model_id))
+    print(json.dumps({k: card[k] for k in ("id", "version", "architecture", "head", "num_classes", "top_k")}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

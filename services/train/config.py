@@ -1,0 +1,59 @@
+"""The train service's one Settings: every default of the CLI and the RQ jobs (env prefix TRAIN_).
+
+Lists are given as JSON in the environment, e.g.
+``TRAIN_SHARDS='["/data/shards/a", "/data/shards/b"]'``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+Arch = Literal["alexnet", "compact"]
+Head = Literal["classifier", "regressor"]
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="TRAIN_", extra="ignore")
+
+    # Data.
+    shards: list[Path] = Field(default_factory=list, description="shard directories to train on")
+    val_fraction: float = Field(0.05, ge=0.0, lt=1.0, description="share of MoCap poses held out")
+    shuffle_buffer: int = Field(2000, ge=1, description="samples in the streaming shuffle buffer")
+    num_workers: int = Field(2, ge=0, description="DataLoader worker processes")
+
+    # Model.
+    arch: Arch = "compact"
+    head: Head = "classifier"
+    num_classes: int = Field(5000, ge=1, description="K, the number of pose classes (paper: 5000)")
+    kmeans_batch_size: int = Field(4096, ge=16)
+
+    # Optimisation.
+    batch_size: int = Field(64, ge=1)
+    lr: float = Field(1e-3, gt=0.0)
+    weight_decay: float = Field(1e-4, ge=0.0)
+    warmup_steps: int = Field(200, ge=0)
+    decay_steps: int = Field(20000, ge=1, description="cosine decay horizon, independent of max_steps")
+    max_steps: int = Field(20000, ge=1, description="stop after this global step (resume continues to it)")
+    seed: int = 0
+    device: str = Field("auto", description="auto | cpu | cuda | cuda:N")
+
+    # Augmentation (training split only).
+    flip_prob: float = Field(0.5, ge=0.0, le=1.0)
+    colour_jitter: float = Field(0.2, ge=0.0, lt=1.0, description="max relative gain per channel")
+    scale_jitter: float = Field(0.1, ge=0.0, lt=0.5, description="max relative zoom about the centre")
+
+    # Bookkeeping.
+    run_dir: Path = Path("runs/train")
+    checkpoint_every: int = Field(500, ge=1)
+    log_every: int = Field(20, ge=1)
+    eval_every: int = Field(1000, ge=1)
+    val_batches: int = Field(50, ge=1, description="validation batches per evaluation during fit")
+
+    # Evaluation and export.
+    eval_batch_size: int = Field(32, ge=1)
+    oracle_k: int | None = Field(None, ge=1, description="hypotheses the best-of-k oracle may pick (None: all T)")
+    model_id: str | None = Field(None, description="model card id; default pose-{arch}-{head}-k{K}")

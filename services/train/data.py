@@ -1,0 +1,376 @@
+"""Stream training samples from WebDataset-style shards.
+
+The shards are plain tars of ``{key}.jpg`` + ``{key}.json`` (``shared.shards``),
+so no ``webdataset`` dependency is needed. ``ShardStream`` is a torch
+``IterableDataset``: each epoch it permutes the shards with the seed, gives
+every (DDP rank, DataLoader worker) pair its own shards, shuffles samples in a
+bounded buffer, decodes the JPEG, reads the label and, for training,
+augments.
+
+Choices where the paper is silent (written down here, as DESIGN.md asks):
+- **Train/validation split** by MoCap pose: a sample is in validation when a
+  hash of its ``mocap`` id and frame falls below ``val_fraction``. All views of
+  one 3D pose are thus on the same side, so validation never sees a training
+  pose from another angle. A label without a ``mocap`` entry is split by its
+  sample key.
+- **Worker split:** with at least as many shards as (ranks x workers), whole
+  shards go round-robin to the workers; with fewer, every worker reads all
+  shards and keeps every n-th sample, so no worker idles and no sample is
+  seen twice in an epoch.
+- **Bad data** never stops a run: an unreadable shard, a sample with a
+  missing part, an undecodable JPEG or a label of the wrong shape is skipped
+  and counted (``ShardStream.error_counts``), across worker processes.
+- **Augmentation** (training only), drawn per sample from (seed, epoch,
+  sample id) so it does not depend on the worker layout: a horizontal flip
+  that mirrors the image, the 2D pose (u -> width - 1 - u, as
+  ``shared.sources`` mirrors pool images) and the 3D pose (x -> -x in the
+  camera frame) and swaps left and right (``skeleton.flip_joints``); then the
+  class is re-assigned from the flipped 3D pose. Then a mild zoom about the
+  image centre (2D labels follow; the 3D pose, being torso-centred and in mm,
+  does not change) and a per-channel colour gain.
+- **Images** come out RGB, (3, 220, 220) uint8; the model normalises.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import zlib
+from collections import Counter
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from shared.camera import CROP_SIZE, apply_affine
+from shared.clustering import PoseClasses, assign_classes
+from shared.errors import DataSourceError, InvalidInputError
+from shared.shards import decode_jpeg, iter_shard, list_shards
+from shared.skeleton import NUM_JOINTS, flip_joints
+from shared.sources import mirror_pose, mirror_visible
+
+ERROR_KINDS = ("bad_shard", "bad_sample", "bad_image", "bad_label")
+_MAX_SLOTS = 256  # (rank-local) DataLoader workers that can report errors
+SPLITS = ("train", "val", "all")
+
+
+@dataclass(frozen=True)
+class Augment:
+    """Label-preserving augmentation strengths (0 disables each)."""
+
+    flip_prob: float = 0.5
+    colour_jitter: float = 0.2
+    scale_jitter: float = 0.1
+
+
+NO_AUGMENT = Augment(0.0, 0.0, 0.0)
+
+
+def resolve_shards(folders: Sequence[str | os.PathLike]) -> list[Path]:
+    """All complete shards of the given folders, folder by folder, each sorted by name.
+
+    Raises DataSourceError when no folder is given, a folder is missing, or a
+    folder holds no shard.
+    """
+    if not folders:
+        raise DataSourceError("shards", "no shard directory given")
+    found: list[Path] = []
+    for folder in folders:
+        folder = Path(folder)
+        if not folder.is_dir():
+            raise DataSourceError(str(folder), "shard directory does not exist")
+        shards = list_shards(folder)
+        if not shards:
+            raise DataSourceError(str(folder), "shard directory holds no *.tar shard")
+        found.extend(shards)
+    return found
+
+
+def sample_id(shard: Path, key: str) -> str:
+    """Stable id of a shard sample: ``{shard stem}/{key}``."""
+    return f"{shard.stem}/{key}"
+
+
+def split_fraction(label: dict, key: str) -> float:
+    """A number in [0, 1) fixed by the sample's MoCap pose (or its key when absent)."""
+    mocap = label.get("mocap") if isinstance(label, dict) else None
+    token = f"{mocap.get('id')}#{mocap.get('frame')}" if isinstance(mocap, dict) else f"key:{key}"
+    digest = hashlib.blake2b(token.encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "big") / 2.0 ** 64
+
+
+def in_split(label: dict, key: str, split: str, val_fraction: float) -> bool:
+    """Whether a sample belongs to ``split`` ("train", "val" or "all")."""
+    if split == "all":
+        return True
+    is_val = split_fraction(label, key) < val_fraction
+    return is_val if split == "val" else not is_val
+
+
+def parse_label(label: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The arrays of a shard label.
+
+    Returns (pose_2d (14, 2) float32 px in the 220 box, pose_3d (14, 3)
+    float32 mm camera frame torso-centred, visible (14,) bool). Raises
+    InvalidInputError naming the bad field.
+    """
+    try:
+        pose_2d = np.asarray(label["pose_2d"], np.float32)
+        pose_3d = np.asarray(label["pose_3d"], np.float32)
+        visible = np.asarray(label["visibility"]).astype(bool)
+    except (KeyError, TypeError, ValueError) as e:
+        raise InvalidInputError(f"label lacks or has a malformed field: {e}") from e
+    for name, arr, shape in (("pose_2d", pose_2d, (NUM_JOINTS, 2)), ("pose_3d", pose_3d, (NUM_JOINTS, 3)),
+                             ("visibility", visible, (NUM_JOINTS,))):
+        if arr.shape != shape:
+            raise InvalidInputError(f"label {name}: expected shape {shape}, got {arr.shape}")
+    if not (np.all(np.isfinite(pose_2d)) and np.all(np.isfinite(pose_3d))):
+        raise InvalidInputError("label pose contains NaN or inf")
+    return pose_2d, pose_3d, visible
+
+
+@dataclass
+class LabelSet:
+    """The labels of one split, read without decoding images.
+
+    ids: N sample ids; poses_2d (N, 14, 2) px; poses_3d (N, 14, 3) mm;
+    visible (N, 14) bool.
+    """
+
+    ids: list[str]
+    poses_2d: np.ndarray
+    poses_3d: np.ndarray
+    visible: np.ndarray
+
+
+def read_labels(shards: Sequence[Path], split: str = "train", val_fraction: float = 0.0,
+                errors: dict[str, int] | None = None) -> LabelSet:
+    """Read the labels of a split (for k-means and the mean-pose baseline).
+
+    Bad shards and samples are skipped and counted into ``errors``.
+    """
+    counter: Counter = Counter()
+    ids, p2, p3, vis = [], [], [], []
+    for shard in shards:
+        for key, _, label in iter_shard(shard, counter):
+            if not in_split(label, key, split, val_fraction):
+                continue
+            try:
+                a, b, c = parse_label(label)
+            except InvalidInputError:
+                counter["bad_label"] += 1
+                continue
+            ids.append(sample_id(shard, key))
+            p2.append(a)
+            p3.append(b)
+            vis.append(c)
+    if errors is not None:
+        for k, v in counter.items():
+            errors[k] = errors.get(k, 0) + v
+    n = len(ids)
+    return LabelSet(ids, np.array(p2, np.float32).reshape(n, NUM_JOINTS, 2),
+                    np.array(p3, np.float32).reshape(n, NUM_JOINTS, 3),
+                    np.array(vis, bool).reshape(n, NUM_JOINTS))
+
+
+def mirror_sample(image: np.ndarray, pose_2d: np.ndarray, pose_3d: np.ndarray, visible: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The left/right mirror of a sample.
+
+    image: (H, W, 3); pose_2d: (14, 2) px in that image (u -> W - 1 - u, as
+    ``sources.mirror_pose``); pose_3d: (14, 3) mm camera frame (x -> -x);
+    visible: (14,). Joint labels swap sides (a mirrored right wrist is a left
+    wrist). Mirroring twice gives the sample back.
+    """
+    p3 = pose_3d.copy()
+    p3[:, 0] = -p3[:, 0]
+    return (np.ascontiguousarray(image[:, ::-1]), mirror_pose(pose_2d, image.shape[1]), flip_joints(p3),
+            mirror_visible(visible))
+
+
+def zoom_sample(image: np.ndarray, pose_2d: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zoom an (H, W, 3) image by ``scale`` about its centre; (14, 2) px follows."""
+    h, w = image.shape[:2]
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    affine = np.array([[scale, 0.0, cx * (1 - scale)], [0.0, scale, cy * (1 - scale)]])
+    out = cv2.warpAffine(image, affine, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                         borderValue=0)
+    return out, apply_affine(pose_2d, affine).astype(np.float32)
+
+
+def jitter_colour(image: np.ndarray, gains: np.ndarray) -> np.ndarray:
+    """Multiply each channel of an (H, W, 3) uint8 image by ``gains`` (3,), saturating."""
+    return np.clip(image.astype(np.float32) * gains.astype(np.float32), 0, 255).astype(np.uint8)
+
+
+def augment_sample(image: np.ndarray, pose_2d: np.ndarray, pose_3d: np.ndarray, visible: np.ndarray,
+                   aug: Augment, rng: np.random.Generator
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+    """Draw one augmentation; returns (image, pose_2d, pose_3d, visible, flipped)."""
+    flipped = bool(rng.random() < aug.flip_prob)
+    if flipped:
+        image, pose_2d, pose_3d, visible = mirror_sample(image, pose_2d, pose_3d, visible)
+    if aug.scale_jitter > 0:
+        image, pose_2d = zoom_sample(image, pose_2d, float(rng.uniform(1 - aug.scale_jitter,
+                                                                       1 + aug.scale_jitter)))
+    if aug.colour_jitter > 0:
+        image = jitter_colour(image, rng.uniform(1 - aug.colour_jitter, 1 + aug.colour_jitter, 3))
+    return image, pose_2d, pose_3d, visible, flipped
+
+
+def dist_rank() -> tuple[int, int]:
+    """(rank, world size) of this process under torch.distributed, else (0, 1)."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return 0, 1
+
+
+class ShardStream(IterableDataset):
+    """Samples of a split of some shards, as dicts of tensors.
+
+    Each item: ``image`` (3, 220, 220) uint8 RGB; ``pose_2d`` (14, 2) float32
+    px; ``pose_3d`` (14, 3) float32 mm; ``visible`` (14,) bool; ``label``
+    int64 class (-1 without classes); ``id`` str.
+
+    ``set_epoch(epoch, skip_batches, batch_size)`` fixes the shard order and
+    shuffle of the next pass, and skips the batches of that epoch a resumed
+    run has already consumed (before decoding them). The skip is exact for a
+    DataLoader with in-order workers as long as no worker has run dry.
+    """
+
+    def __init__(self, shards: Sequence[Path], split: str = "train", val_fraction: float = 0.05,
+                 classes: PoseClasses | None = None, augment: Augment = NO_AUGMENT,
+                 shuffle_buffer: int = 0, seed: int = 0, include_ids: set[str] | None = None,
+                 rank: int | None = None, world_size: int | None = None) -> None:
+        super().__init__()
+        if split not in SPLITS:
+            raise InvalidInputError(f"split must be one of {SPLITS}, got {split!r}")
+        self.shards = [Path(s) for s in shards]
+        self.split, self.val_fraction = split, val_fraction
+        self.classes, self.augment = classes, augment
+        self.shuffle_buffer, self.seed = shuffle_buffer, seed
+        self.include_ids = include_ids
+        self.epoch, self.skip_batches, self.batch_size = 0, 0, 1
+        # Read in the main process: a worker process may not see the process group.
+        default_rank, default_world = dist_rank()
+        self.rank = default_rank if rank is None else rank
+        self.world_size = default_world if world_size is None else world_size
+        # Shared memory, so that DataLoader worker processes can report what they skipped.
+        self._errors = torch.zeros(_MAX_SLOTS, len(ERROR_KINDS), dtype=torch.int64).share_memory_()
+
+    def set_epoch(self, epoch: int, skip_batches: int = 0, batch_size: int = 1) -> None:
+        self.epoch, self.skip_batches, self.batch_size = epoch, skip_batches, batch_size
+
+    def error_counts(self) -> dict[str, int]:
+        """Skipped items so far, by kind (summed over workers and epochs)."""
+        totals = self._errors.sum(dim=0).tolist()
+        return {kind: int(n) for kind, n in zip(ERROR_KINDS, totals)}
+
+    def _worker(self) -> tuple[int, int, int, int]:
+        """(global worker index, global worker count, local role, local slot) of this process.
+
+        A resumed loader must serve batch ``skip_batches`` first, but a
+        DataLoader always starts with its worker 0; so local worker w plays
+        the part (the shards, shuffle and position) of worker
+        (w + skip_batches) mod n of the uninterrupted run.
+        """
+        info = get_worker_info()
+        local, nlocal = (info.id, info.num_workers) if info is not None else (0, 1)
+        role = (local + self.skip_batches) % nlocal
+        return self.rank * nlocal + role, self.world_size * nlocal, role, local % _MAX_SLOTS
+
+    def _raw(self, worker: int, workers: int, slot: int) -> Iterator[tuple[Path, str, bytes, dict]]:
+        """The (shard, key, jpeg, label) entries of this worker's part of the split."""
+        order = np.random.default_rng([self.seed, self.epoch]).permutation(len(self.shards))
+        shards = [self.shards[i] for i in order] if self.shuffle_buffer > 0 else self.shards
+        by_shard = len(shards) >= workers
+        mine = shards[worker::workers] if by_shard else shards
+        n = 0
+        for shard in mine:
+            counter: Counter = Counter()
+            for key, jpeg, label in iter_shard(shard, counter):
+                if not in_split(label, key, self.split, self.val_fraction):
+                    continue
+                if self.include_ids is not None and sample_id(shard, key) not in self.include_ids:
+                    continue
+                n += 1
+                if by_shard or (n - 1) % workers == worker:
+                    yield shard, key, jpeg, label
+            if by_shard or worker == 0:  # all workers read every shard otherwise: count once
+                self._count(slot, counter)
+
+    def _count(self, slot: int, counter: dict[str, int]) -> None:
+        for kind, n in counter.items():
+            self._errors[slot, ERROR_KINDS.index(kind)] += n
+
+    def _shuffled(self, entries: Iterator, worker: int) -> Iterator:
+        if self.shuffle_buffer <= 1:
+            yield from entries
+            return
+        rng = np.random.default_rng([self.seed, self.epoch, worker, 1])
+        buf: list = []
+        for entry in entries:
+            if len(buf) < self.shuffle_buffer:
+                buf.append(entry)
+                continue
+            i = int(rng.integers(len(buf)))
+            buf[i], entry = entry, buf[i]
+            yield entry
+        rng.shuffle(buf)
+        yield from buf
+
+    def __iter__(self) -> Iterator[dict]:
+        worker, workers, role, slot = self._worker()
+        nlocal = workers // self.world_size
+        # Batches b < skip_batches with b % nlocal == role were this worker's.
+        skip = max(0, -(-(self.skip_batches - role) // nlocal)) * self.batch_size
+        for shard, key, jpeg, label in self._shuffled(self._raw(worker, workers, slot), worker):
+            try:
+                arrays = parse_label(label)
+            except InvalidInputError:
+                self._count(slot, {"bad_label": 1})
+                continue
+            # Skip after the (cheap) label check and before the JPEG decode; a bad
+            # JPEG inside the skipped part shifts the resume point by one sample.
+            if skip > 0:
+                skip -= 1
+                continue
+            item = self._decode(sample_id(shard, key), jpeg, *arrays, slot)
+            if item is not None:
+                yield item
+
+    def _decode(self, sid: str, jpeg: bytes, pose_2d: np.ndarray, pose_3d: np.ndarray, visible: np.ndarray,
+                slot: int) -> dict | None:
+        try:
+            image = decode_jpeg(jpeg)
+        except ValueError:
+            self._count(slot, {"bad_image": 1})
+            return None
+        if image.shape[:2] != (CROP_SIZE, CROP_SIZE):
+            self._count(slot, {"bad_image": 1})
+            return None
+        if self.augment != NO_AUGMENT:
+            rng = np.random.default_rng([self.seed, self.epoch, zlib.crc32(sid.encode()), 2])
+            image, pose_2d, pose_3d, visible, _ = augment_sample(image, pose_2d, pose_3d, visible,
+                                                                 self.augment, rng)
+        cls = int(assign_classes(pose_3d[None], self.classes)[0]) if self.classes is not None else -1
+        rgb = np.ascontiguousarray(image[:, :, ::-1].transpose(2, 0, 1))
+        return {"image": torch.from_numpy(rgb), "pose_2d": torch.from_numpy(pose_2d),
+                "pose_3d": torch.from_numpy(pose_3d), "visible": torch.from_numpy(visible),
+                "label": torch.tensor(cls, dtype=torch.int64), "id": sid}
+
+
+def make_loader(stream: ShardStream, batch_size: int, num_workers: int, drop_last: bool,
+                generator: torch.Generator | None = None) -> DataLoader:
+    """A DataLoader over a stream (in-order workers, which the resume skip relies on).
+
+    Pass a ``generator`` so that creating the loader's iterator does not draw
+    from the global torch RNG (which a resumed run restores).
+    """
+    return DataLoader(stream, batch_size=batch_size, num_workers=num_workers, drop_last=drop_last,
+                      persistent_workers=False, pin_memory=torch.cuda.is_available(),
+                      generator=generator if generator is not None else torch.Generator().manual_seed(0))

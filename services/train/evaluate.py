@@ -1,0 +1,355 @@
+"""Evaluate a model (ONNX, as shipped, or a torch checkpoint) or the mean-pose baseline.
+
+Metrics (``shared.metrics``): the 2D error in px of the 220x220 box over the
+visible joints among the 13 evaluated, overall and per joint group (the
+paper's Table 4 order); MPJPE and PA-MPJPE in mm where a 3D ground truth
+exists (shards); and, where the ground-truth class is known (a checkpoint on
+shards), the class accuracy. Each pose error is given for the top-1
+hypothesis and for the best-of-k oracle: per sample, the hypothesis among
+the first k with the smallest error of that metric.
+
+Data: the samples of a split of some shards, or a real image set in LSP
+format, cropped with the DESIGN normalisation box of its ground-truth 2D
+pose (so the crop is the box the model was trained on, and the ground truth
+maps into the same 220 frame as the prediction).
+
+Every predictor takes (B, 3, 220, 220) float32 RGB 0..255 and answers the
+four outputs of the model-card contract (``shared.modelcard``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from shared.camera import apply_affine, box_to_crop_affine, crop_to_box, normalisation_box
+from shared.errors import DataSourceError, InvalidInputError
+from shared.metrics import best_of_k, group_errors, mpjpe, pa_mpjpe, pose_2d_error
+from shared.modelcard import MAX_TOP_K, ONNX_NAME, OUTPUT_NAMES, load_model_card
+from shared.skeleton import EVAL_JOINTS, JOINT_GROUPS, NUM_JOINTS
+from shared.sources import Pool, pool_image
+from services.train.data import ShardStream, make_loader
+
+
+class Predictor(Protocol):
+    """Anything that answers the model-card outputs for a batch of 220 crops."""
+
+    name: str
+    top_k: int
+
+    def predict(self, images: np.ndarray) -> dict[str, np.ndarray]:
+        """images (B, 3, 220, 220) float32 RGB 0..255 -> {scores, class_ids, poses_3d, poses_2d}."""
+
+
+class OnnxPredictor:
+    """The shipped artifact: ``model.onnx`` under onnxruntime, checked against its card."""
+
+    def __init__(self, model_dir: str | os.PathLike, threads: int = 2) -> None:
+        import onnxruntime as ort
+
+        self.card = load_model_card(model_dir)
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        self.session = ort.InferenceSession(str(Path(model_dir) / ONNX_NAME), options,
+                                            providers=["CPUExecutionProvider"])
+        self.name = f"onnx:{self.card['id']}"
+        self.top_k = int(self.card["top_k"])
+
+    def predict(self, images: np.ndarray) -> dict[str, np.ndarray]:
+        outs = self.session.run(OUTPUT_NAMES, {"image": np.ascontiguousarray(images, np.float32)})
+        return dict(zip(OUTPUT_NAMES, outs))
+
+
+class TorchPredictor:
+    """An ``ExportGraph`` run by torch (the graph before export)."""
+
+    def __init__(self, graph: torch.nn.Module, device: str | torch.device = "cpu", name: str = "torch",
+                 classes=None) -> None:
+        self.graph = graph.to(device).eval()
+        self.device = torch.device(device)
+        self.name = name
+        self.top_k = int(graph.top_k)
+        self.classes = classes
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, device: str = "cpu", top_k: int = MAX_TOP_K
+                        ) -> "TorchPredictor":
+        from services.train.fit import load_checkpoint, graph_from_checkpoint
+
+        ckpt = load_checkpoint(path)
+        graph, classes = graph_from_checkpoint(ckpt, top_k)
+        return cls(graph, device, name=f"torch:{Path(path).name}@{ckpt['step']}", classes=classes)
+
+    @torch.no_grad()
+    def predict(self, images: np.ndarray) -> dict[str, np.ndarray]:
+        x = torch.as_tensor(np.asarray(images, np.float32), device=self.device)
+        outs = self.graph(x)
+        return {name: t.cpu().numpy() for name, t in zip(OUTPUT_NAMES, outs)}
+
+
+class MeanPosePredictor:
+    """The baseline that answers the training-set mean pose for every image.
+
+    mean_2d: (14, 2) px in the 220 box; mean_3d: (14, 3) mm.
+    """
+
+    def __init__(self, mean_2d: np.ndarray, mean_3d: np.ndarray) -> None:
+        self.mean_2d = np.asarray(mean_2d, np.float32).reshape(NUM_JOINTS, 2)
+        self.mean_3d = np.asarray(mean_3d, np.float32).reshape(NUM_JOINTS, 3)
+        self.name = "mean-pose"
+        self.top_k = 1
+
+    def predict(self, images: np.ndarray) -> dict[str, np.ndarray]:
+        b = len(images)
+        return {"scores": np.ones((b, 1), np.float32), "class_ids": np.full((b, 1), -1, np.int64),
+                "poses_3d": np.broadcast_to(self.mean_3d, (b, 1, NUM_JOINTS, 3)).copy(),
+                "poses_2d": np.broadcast_to(self.mean_2d, (b, 1, NUM_JOINTS, 2)).copy()}
+
+
+class Evaluation:
+    """Accumulates predictions against ground truth, then ``summary()``.
+
+    k: hypotheses the oracle may choose among (None: all the predictor gives).
+    """
+
+    def __init__(self, k: int | None = None) -> None:
+        self.k = k
+        self.err_2d: list[np.ndarray] = []
+        self.err_2d_oracle: list[np.ndarray] = []
+        self.mpjpe: list[np.ndarray] = []
+        self.mpjpe_oracle: list[np.ndarray] = []
+        self.pa: list[np.ndarray] = []
+        self.pa_oracle: list[np.ndarray] = []
+        self.correct: list[np.ndarray] = []
+        self.correct_k: list[np.ndarray] = []
+        self.top_k_seen = 0
+
+    def add(self, out: dict[str, np.ndarray], gt_2d: np.ndarray, visible: np.ndarray,
+            gt_3d: np.ndarray | None = None, gt_class: np.ndarray | None = None) -> None:
+        """One batch: out = predictor answers; gt_2d (B, 14, 2) px; visible (B, 14);
+        gt_3d (B, 14, 3) mm or None; gt_class (B,) or None."""
+        k = min(self.k or out["poses_2d"].shape[1], out["poses_2d"].shape[1])
+        self.top_k_seen = max(self.top_k_seen, k)
+        p2, p3 = out["poses_2d"][:, :k], out["poses_3d"][:, :k]
+        rows = np.arange(len(gt_2d))
+        # (B, k, 14) per joint per hypothesis.
+        e2 = pose_2d_error(p2, np.repeat(gt_2d[:, None], k, 1), np.repeat(visible[:, None], k, 1))
+        self.err_2d.append(e2[:, 0])
+        with np.errstate(invalid="ignore"):  # a sample with no visible joint gives NaN (never chosen)
+            sel = e2[..., list(EVAL_JOINTS)]
+            per_hyp = np.nansum(sel, axis=-1) / np.count_nonzero(~np.isnan(sel), axis=-1)
+        self.err_2d_oracle.append(e2[rows, best_of_k(per_hyp)] if len(rows) else e2[:, 0])
+        if gt_3d is not None:
+            g3 = np.repeat(gt_3d[:, None], k, 1)
+            m, pa = mpjpe(p3, g3), pa_mpjpe(p3, g3)
+            self.mpjpe.append(m[:, 0])
+            self.pa.append(pa[:, 0])
+            self.mpjpe_oracle.append(m[rows, best_of_k(m)])
+            self.pa_oracle.append(pa[rows, best_of_k(pa)])
+        if gt_class is not None:
+            ids = out["class_ids"][:, :k]
+            self.correct.append(ids[:, 0] == gt_class)
+            self.correct_k.append((ids == gt_class[:, None]).any(axis=1))
+
+    def summary(self) -> dict:
+        """{"samples", "k", "pose_2d_px": {"top1": groups, "oracle": groups}, and where
+        known "mpjpe_mm", "pa_mpjpe_mm" ({"top1", "oracle"}) and "class_accuracy"}."""
+        n = sum(len(e) for e in self.err_2d)
+        result: dict = {"samples": n, "k": self.top_k_seen}
+        if n == 0:
+            return result
+        result["pose_2d_px"] = {"top1": group_errors(np.concatenate(self.err_2d)),
+                                "oracle": group_errors(np.concatenate(self.err_2d_oracle))}
+        if self.mpjpe:
+            result["mpjpe_mm"] = {"top1": float(np.concatenate(self.mpjpe).mean()),
+                                  "oracle": float(np.concatenate(self.mpjpe_oracle).mean())}
+            result["pa_mpjpe_mm"] = {"top1": float(np.concatenate(self.pa).mean()),
+                                     "oracle": float(np.concatenate(self.pa_oracle).mean())}
+        if self.correct:
+            result["class_accuracy"] = {"top1": float(np.concatenate(self.correct).mean()),
+                                        "top_k": float(np.concatenate(self.correct_k).mean())}
+        return result
+
+
+def images_to_input(images: torch.Tensor | np.ndarray) -> np.ndarray:
+    """(B, 3, 220, 220) uint8 RGB (as the shard stream gives) -> float32 0..255."""
+    return np.asarray(images, dtype=np.float32)
+
+
+def evaluate_batches(predictor: Predictor, batches: Iterable[dict], k: int | None = None,
+                     with_classes: bool = False, max_batches: int | None = None) -> dict:
+    """Run a predictor over batches of the shard stream (dicts of tensors); returns the summary."""
+    ev = Evaluation(k)
+    for i, batch in enumerate(batches):
+        if max_batches is not None and i >= max_batches:
+            break
+        out = predictor.predict(images_to_input(batch["image"]))
+        gt_class = batch["label"].numpy() if with_classes else None
+        ev.add(out, batch["pose_2d"].numpy(), batch["visible"].numpy(), batch["pose_3d"].numpy(), gt_class)
+    return ev.summary()
+
+
+def read_id_list(path: str | os.PathLike) -> set[str]:
+    """Ids from a JSON file: a list of strings, or an object with an ``ids`` list."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise DataSourceError(str(path), f"unreadable id list: {e}") from e
+    ids = data.get("ids") if isinstance(data, dict) else data
+    if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
+        raise DataSourceError(str(path), "expected a JSON list of id strings or {\"ids\": [...]}")
+    return set(ids)
+
+
+def read_metrics(path: str | os.PathLike) -> dict:
+    """The results of an ``eval`` JSON file (for the model card's metrics)."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise DataSourceError(str(path), f"unreadable metrics file: {e}") from e
+    if not isinstance(data, dict):
+        raise DataSourceError(str(path), "expected a JSON object")
+    return data.get("results", data)
+
+
+def evaluate_shards(predictor: Predictor, shards: Sequence[Path], split: str = "val", val_fraction: float = 0.05,
+                    batch_size: int = 32, include_ids: set[str] | None = None, k: int | None = None) -> dict:
+    """Evaluate on the samples of a split of some shards (no augmentation)."""
+    stream = ShardStream(shards, split=split, val_fraction=val_fraction,
+                         classes=getattr(predictor, "classes", None), include_ids=include_ids)
+    summary = evaluate_batches(predictor, make_loader(stream, batch_size, 0, drop_last=False), k,
+                               with_classes=getattr(predictor, "classes", None) is not None)
+    summary["skipped"] = stream.error_counts()
+    return summary
+
+
+def crop_pool_entry(pool: Pool, i: int) -> tuple[np.ndarray, np.ndarray]:
+    """The 220 crop of one pool entry and its ground truth in the crop frame.
+
+    Returns (crop (220, 220, 3) uint8 BGR, pose_2d (14, 2) px in the crop).
+    Raises InvalidInputError when the entry has fewer than 2 visible joints.
+    """
+    image = np.ascontiguousarray(pool_image(pool, i))
+    box = normalisation_box(pool.poses[i], pool.visible[i])
+    return crop_to_box(image, *box), apply_affine(pool.poses[i], box_to_crop_affine(*box)).astype(np.float32)
+
+
+def evaluate_pool(predictor: Predictor, pool: Pool, include_ids: set[str] | None = None, batch_size: int = 32,
+                  k: int | None = None) -> dict:
+    """Evaluate 2D errors on a real annotated image set (e.g. LSP), one crop per entry."""
+    chosen = [i for i, pid in enumerate(pool.ids) if include_ids is None or pid in include_ids]
+    if include_ids is not None and not chosen:
+        example = next(iter(include_ids), "")
+        raise InvalidInputError(f"none of the {len(include_ids)} requested ids (e.g. {example!r}) is in the "
+                                f"image set (whose ids look like {pool.ids[0]!r})" if len(pool) else
+                                "the image set is empty")
+    ev = Evaluation(k)
+    skipped = 0
+    for start in range(0, len(chosen), batch_size):
+        crops, gts, vis = [], [], []
+        for i in chosen[start:start + batch_size]:
+            try:
+                crop, gt = crop_pool_entry(pool, i)
+            except InvalidInputError:
+                skipped += 1
+                continue
+            crops.append(crop[:, :, ::-1].transpose(2, 0, 1))
+            gts.append(gt)
+            vis.append(pool.visible[i])
+        if crops:
+            ev.add(predictor.predict(np.stack(crops).astype(np.float32)), np.stack(gts), np.stack(vis))
+    summary = ev.summary()
+    summary["skipped"] = {"too_few_visible_joints": skipped}
+    return summary
+
+
+def format_table(results: dict[str, dict]) -> str:
+    """A text table of summaries: one row per (evaluation, top1|oracle)."""
+    groups = list(JOINT_GROUPS) + ["all"]
+    head = f"{'evaluation':<34}{'n':>6}  " + "".join(f"{g:>9}" for g in groups) + f"{'MPJPE':>9}{'PA-MPJPE':>9}"
+    lines = [f"2D error: px in the 220 box over visible joints ({len(EVAL_JOINTS)} evaluated); 3D: mm", head,
+             "-" * len(head)]
+
+    def cell(v) -> str:
+        return f"{v:9.2f}" if isinstance(v, float) and np.isfinite(v) else f"{'-':>9}"
+
+    for name, s in results.items():
+        for which in ("top1", "oracle"):
+            label = f"{name} [{which if which == 'top1' else 'best-of-' + str(s.get('k'))}]"
+            g = s.get("pose_2d_px", {}).get(which, {})
+            row = f"{label:<34}{s.get('samples', 0):>6}  " + "".join(cell(g.get(x)) for x in groups)
+            row += cell(s.get("mpjpe_mm", {}).get(which)) + cell(s.get("pa_mpjpe_mm", {}).get(which))
+            lines.append(row)
+        if "class_accuracy" in s:
+            acc = s["class_accuracy"]
+            lines.append(f"{'':<34}class accuracy: top-1 {acc['top1']:.3f}, top-{s['k']} {acc['top_k']:.3f}")
+    return "\n".join(lines)
+
+
+def run_eval(model_dir: Path | None = None, checkpoint: Path | None = None, baseline: bool = False,
+             shards: Sequence[Path] = (), split: str = "val", val_fraction: float = 0.05,
+             lsp: Path | None = None, include_ids: Path | None = None, out: Path | None = None,
+             batch_size: int = 32, k: int | None = None, device: str = "auto") -> dict:
+    """The ``eval`` command: every requested predictor on every requested data set.
+
+    Predictors: the ONNX model in ``model_dir``, the torch ``checkpoint``, and
+    with ``baseline`` the mean pose of the checkpoint's training split (or of
+    the train split of ``shards`` when no checkpoint is given). Data: the
+    ``split`` of ``shards`` and the LSP-format folder ``lsp`` (restricted to
+    the ids of the ``include_ids`` JSON file when given). Returns
+    {"results": {"{data}/{predictor}": summary}, "table": str}; writes it to
+    ``out`` as JSON when given.
+    """
+    from services.train.fit import load_checkpoint, resolve_device
+    from shared.shards import write_json_atomic
+
+    predictors: list[Predictor] = []
+    if model_dir is not None:
+        predictors.append(OnnxPredictor(model_dir))
+    if checkpoint is not None:
+        predictors.append(TorchPredictor.from_checkpoint(checkpoint, device=str(resolve_device(device))))
+    if baseline:
+        if checkpoint is not None:
+            mean = load_checkpoint(checkpoint)["mean_pose"]
+            predictors.append(MeanPosePredictor(np.asarray(mean["pose_2d"]), np.asarray(mean["pose_3d"])))
+        elif shards:
+            from services.train.data import read_labels, resolve_shards
+
+            labels = read_labels(resolve_shards(shards), "train", val_fraction)
+            if not len(labels.ids):
+                raise DataSourceError(str(shards[0]), "no training sample for the mean-pose baseline")
+            predictors.append(MeanPosePredictor(labels.poses_2d.mean(0), labels.poses_3d.mean(0)))
+        else:
+            raise InvalidInputError("the mean-pose baseline needs a checkpoint or training shards")
+    if not predictors:
+        raise InvalidInputError("nothing to evaluate: give a model directory, a checkpoint or the baseline")
+    if not shards and lsp is None:
+        raise InvalidInputError("no data to evaluate on: give shard directories and/or an LSP folder")
+    ids = read_id_list(include_ids) if include_ids is not None else None
+    results: dict[str, dict] = {}
+    if shards:
+        from services.train.data import resolve_shards
+
+        found = resolve_shards(shards)
+        for p in predictors:
+            results[f"shards:{split}/{p.name}"] = evaluate_shards(p, found, split, val_fraction, batch_size, ids, k)
+    if lsp is not None:
+        from shared.sources import load_pool
+
+        pool = load_pool([("lsp", Path(lsp))], mirror=False)
+        for p in predictors:
+            summary = evaluate_pool(p, pool, ids, batch_size, k)
+            summary["pool_stats"] = dict(pool.stats)  # what the loader's annotation filters dropped
+            results[f"lsp:{Path(lsp).name}/{p.name}"] = summary
+    report = {"results": results, "table": format_table(results)}
+    if out is not None:
+        write_json_atomic(out, report)
+    return report
+

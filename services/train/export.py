@@ -1,0 +1,79 @@
+"""Export a checkpoint to the shipped artifact: ``model.onnx`` + ``model.json``.
+
+The graph is ``models.ExportGraph`` (network, softmax, top-k, gather of the
+class-mean poses), traced by torch's TorchScript-based ONNX exporter
+(``dynamo=False``: the torch.export-based one needs onnxscript, which the
+project does not depend on) at opset 17 with a dynamic batch axis. After
+writing, the export checks that onnxruntime and torch agree on a random batch
+and that the card validates against the graph (``shared.modelcard``), so a
+bad artifact never leaves this function.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from shared.camera import CROP_SIZE
+from shared.errors import ModelCardError
+from shared.modelcard import CARD_NAME, INPUT_NAME, MAX_TOP_K, ONNX_NAME, OUTPUT_NAMES, load_model_card
+from shared.shards import write_json_atomic
+from services.train.card import build_card
+from services.train.fit import graph_from_checkpoint, load_checkpoint
+
+OPSET = 17
+PARITY_ATOL = 1e-4
+
+
+def export_onnx(graph: torch.nn.Module, path: str | os.PathLike) -> None:
+    """Write an ExportGraph to ``path`` as ONNX with input ``image`` and a dynamic batch axis."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    example = torch.zeros(2, 3, CROP_SIZE, CROP_SIZE)
+    graph = graph.eval()
+    with warnings.catch_warnings():
+        # The legacy exporter announces its own deprecation; the choice is documented above.
+        warnings.simplefilter("ignore")
+        torch.onnx.export(graph, (example,), str(tmp), dynamo=False, opset_version=OPSET,
+                          input_names=[INPUT_NAME], output_names=list(OUTPUT_NAMES),
+                          dynamic_axes={name: {0: "batch"} for name in (INPUT_NAME, *OUTPUT_NAMES)})
+    os.replace(tmp, path)
+
+
+def check_parity(graph: torch.nn.Module, onnx_path: str | os.PathLike, batch: int = 2, seed: int = 0,
+                 atol: float = PARITY_ATOL) -> float:
+    """Run torch and onnxruntime on one random batch; returns the largest score difference.
+
+    Raises ModelCardError when the scores differ by more than ``atol`` or the
+    top-k class ids differ.
+    """
+    import onnxruntime as ort
+
+    x = np.random.default_rng(seed).uniform(0, 255, (batch, 3, CROP_SIZE, CROP_SIZE)).astype(np.float32)
+    with torch.no_grad():
+        want = [t.numpy() for t in graph.eval()(torch.from_numpy(x))]
+    session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    got = session.run(list(OUTPUT_NAMES), {INPUT_NAME: x})
+    diff = float(np.abs(got[0] - want[0]).max())
+    if diff > atol or not np.array_equal(got[1], want[1]):
+        raise ModelCardError(f"{onnx_path}: onnxruntime and torch disagree (max score difference {diff:.2e})",
+                             field="onnx")
+    return diff
+
+
+def export_model(checkpoint: str | os.PathLike, out_dir: str | os.PathLike, metrics: dict | None = None,
+                 model_id: str | None = None) -> dict:
+    """Export a checkpoint into ``out_dir`` (model.onnx, model.json); returns the validated card."""
+    ckpt = load_checkpoint(checkpoint)
+    graph, _ = graph_from_checkpoint(ckpt, MAX_TOP_K)
+    out_dir = Path(out_dir)
+    onnx_path = out_dir / ONNX_NAME
+    export_onnx(graph, onnx_path)
+    check_parity(graph, onnx_path)
+    write_json_atomic(out_dir / CARD_NAME, build_card(ckpt, onnx_path, metrics, model_id))
+    return load_model_card(out_dir)

@@ -1,0 +1,385 @@
+"""The training loop: pose classes, model, optimiser, checkpoints and resume.
+
+``fit(settings)`` trains one run in ``settings.run_dir``:
+
+1. reads the training-split labels and fits the K pose classes
+   (``services.train.classes``; classifier only) and the mean pose (baseline);
+2. trains with AdamW, a linear warm-up and a cosine decay over
+   ``decay_steps`` (independent of ``max_steps``, so that stopping early and
+   resuming does not change the schedule);
+3. logs to ``metrics.jsonl`` every ``log_every`` steps and validates every
+   ``eval_every`` steps (and at the end) on the validation split;
+4. writes ``checkpoint.pt`` every ``checkpoint_every`` steps and at the end.
+
+Resume (``resume=True``) restores the model, optimiser, scheduler, step,
+epoch, the position in the epoch (the batches already seen are skipped
+without decoding), and the torch/numpy/python RNG states, so that a run cut
+at step N and resumed gives the weights the uninterrupted run has (exactly on
+CPU with ``num_workers`` unchanged). The resumed run keeps the checkpoint's
+settings; only the fields given as overrides change, and the ones that
+define the data or the model may not.
+
+Runs on CUDA when present (``device="auto"``), and under ``torchrun`` with
+DDP (rank 0 logs and checkpoints; each rank reads its own shards).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import shlex
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from shared.clustering import PoseClasses
+from shared.errors import DataSourceError, InvalidInputError
+from shared.modelcard import MAX_TOP_K
+from shared.shards import sha256_file
+from services.train.classes import fit_pose_classes, save_classes
+from services.train.config import Settings
+from services.train.data import Augment, ShardStream, make_loader, read_labels, resolve_shards
+from services.train.evaluate import TorchPredictor, evaluate_batches
+from services.train.models import ExportGraph, PoseNet, build_model, encode_regression_targets
+
+CHECKPOINT_NAME = "checkpoint.pt"
+METRICS_NAME = "metrics.jsonl"
+CHECKPOINT_FORMAT = 1
+#: Settings a resumed run may not change: they define the data, the classes or the model.
+LOCKED_ON_RESUME = ("shards", "arch", "head", "num_classes", "seed", "batch_size", "val_fraction")
+DECAY_FLOOR = 0.01  # the cosine decays to this fraction of lr, then stays
+
+
+@dataclass
+class FitResult:
+    run_dir: Path
+    checkpoint: Path
+    start_step: int
+    step: int
+    num_classes: int
+    last_log: dict
+    val: dict
+
+    def to_dict(self) -> dict:
+        return {"run_dir": str(self.run_dir), "checkpoint": str(self.checkpoint), "start_step": self.start_step,
+                "step": self.step, "num_classes": self.num_classes, "last_log": self.last_log, "val": self.val}
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> CUDA when available, else CPU; anything else as torch reads it."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise InvalidInputError(f"device {name!r} requested but CUDA is not available")
+    return device
+
+
+def lr_factor(step: int, warmup_steps: int, decay_steps: int) -> float:
+    """Multiplier of the base learning rate at a step: linear warm-up, then cosine to DECAY_FLOOR."""
+    if step < warmup_steps:
+        return (step + 1) / warmup_steps
+    t = min(1.0, (step - warmup_steps) / max(1, decay_steps - warmup_steps))
+    return DECAY_FLOOR + (1 - DECAY_FLOOR) * 0.5 * (1 + math.cos(math.pi * t))
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def rng_state() -> dict:
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def describe_manifests(shard_dirs: list[Path]) -> list[dict]:
+    """{"path", "sha256"} of each shard directory's manifest.json (sha256 None when absent)."""
+    out = []
+    for folder in shard_dirs:
+        manifest = Path(folder) / "manifest.json"
+        out.append({"path": str(manifest), "sha256": sha256_file(manifest) if manifest.is_file() else None})
+    return out
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict:
+    """Read a checkpoint written by ``fit``; DataSourceError when missing or not one."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / CHECKPOINT_NAME
+    if not path.is_file():
+        raise DataSourceError(str(path), "no checkpoint here")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # torch.load raises many types for a corrupt file
+        raise DataSourceError(str(path), f"unreadable checkpoint: {e}") from e
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise DataSourceError(str(path), "not a checkpoint of this trainer (format mismatch)")
+    return ckpt
+
+
+def classes_from_checkpoint(ckpt: dict) -> PoseClasses | None:
+    c = ckpt.get("classes")
+    if c is None:
+        return None
+    return PoseClasses(np.asarray(c["means_3d"]), np.asarray(c["means_2d"]), np.asarray(c["counts"]))
+
+
+def model_from_checkpoint(ckpt: dict) -> PoseNet:
+    net = build_model(ckpt["arch"], ckpt["head"], ckpt["num_classes"])
+    net.load_state_dict(ckpt["model"])
+    return net.eval()
+
+
+def graph_from_checkpoint(ckpt: dict, top_k: int = MAX_TOP_K) -> tuple[ExportGraph, PoseClasses | None]:
+    """The servable graph of a checkpoint (and its classes)."""
+    classes = classes_from_checkpoint(ckpt)
+    net = model_from_checkpoint(ckpt)
+    if classes is None:
+        return ExportGraph(net).eval(), None
+    graph = ExportGraph(net, torch.from_numpy(classes.means_3d), torch.from_numpy(classes.means_2d), top_k)
+    return graph.eval(), classes
+
+
+def _save_atomic(obj: dict, path: Path) -> None:
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def resume_settings(run_dir: str | os.PathLike, overrides: dict | None = None) -> Settings:
+    """The settings of the run in ``run_dir`` with ``overrides`` applied.
+
+    Raises InvalidInputError when an override changes a field of
+    LOCKED_ON_RESUME, DataSourceError when there is no checkpoint.
+    """
+    ckpt = load_checkpoint(Path(run_dir) / CHECKPOINT_NAME)
+    saved = ckpt["settings"]
+    overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
+    candidate = Settings(**{**saved, **overrides, "run_dir": Path(run_dir)})
+    current = candidate.model_dump(mode="json")
+    changed = [k for k in LOCKED_ON_RESUME if current[k] != saved[k]]
+    if changed:
+        raise InvalidInputError(f"a resumed run cannot change {changed}; start a new run directory instead",
+                                fields=changed)
+    return candidate
+
+
+def _setup_distributed(device: torch.device) -> tuple[int, int, torch.device]:
+    """Join the torchrun process group when WORLD_SIZE > 1; returns (rank, world, device)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1, device
+    if not torch.distributed.is_initialized():
+        backend = "nccl" if device.type == "cuda" else "gloo"
+        torch.distributed.init_process_group(backend)
+    if device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(device)
+    return torch.distributed.get_rank(), world, device
+
+
+def _fit_classes(settings: Settings, shards: list[Path], rank: int, world: int) -> tuple[dict | None, dict, dict]:
+    """Fit the classes (rank 0) and share them; returns (classes dict, mean pose, label errors)."""
+    payload = [None]
+    if rank == 0:
+        errors: dict[str, int] = {}
+        labels = read_labels(shards, "train", settings.val_fraction, errors)
+        if not labels.ids:
+            raise DataSourceError(str(settings.shards[0]), f"no usable training sample (skipped: {errors})")
+        mean = {"pose_2d": labels.poses_2d.mean(0), "pose_3d": labels.poses_3d.mean(0)}
+        classes = None
+        if settings.head == "classifier":
+            pc = fit_pose_classes(labels.poses_3d, labels.poses_2d, settings.num_classes, settings.seed,
+                                  settings.kmeans_batch_size)
+            classes = {"means_3d": pc.means_3d, "means_2d": pc.means_2d, "counts": pc.counts}
+        payload = [(classes, mean, errors)]
+    if world > 1:
+        torch.distributed.broadcast_object_list(payload, src=0)
+    return payload[0]
+
+
+def batch_loss(net: nn.Module, head: str, batch: dict, device: torch.device) -> tuple[torch.Tensor, dict]:
+    """The loss of one stream batch: cross-entropy over the K classes, or the MSE of the
+    normalised 70-D regression target. Returns (loss, {"accuracy"} for a classifier)."""
+    images = batch["image"].to(device, non_blocking=True).float()
+    out = net(images)
+    if head == "classifier":
+        target = batch["label"].to(device)
+        loss = nn.functional.cross_entropy(out, target)
+        return loss, {"accuracy": float((out.argmax(1) == target).float().mean())}
+    target = encode_regression_targets(batch["pose_3d"].to(device), batch["pose_2d"].to(device))
+    return nn.functional.mse_loss(out, target), {}
+
+
+@torch.no_grad()
+def validate(net: PoseNet, classes: PoseClasses | None, loader, device: torch.device, max_batches: int,
+             top_k: int = MAX_TOP_K) -> dict:
+    """Loss and pose metrics (``evaluate.Evaluation``) on at most ``max_batches`` validation batches."""
+    was_training = net.training
+    net.eval()
+    if classes is not None:
+        graph = ExportGraph(net, torch.from_numpy(classes.means_3d), torch.from_numpy(classes.means_2d), top_k)
+    else:
+        graph = ExportGraph(net)
+    losses: list[float] = []
+
+    def batches():
+        for i, batch in enumerate(loader):
+            if i >= max_batches:
+                return
+            losses.append(float(batch_loss(net, net.head_type, batch, device)[0]))
+            yield batch
+
+    summary = evaluate_batches(TorchPredictor(graph, device), batches(), with_classes=classes is not None)
+    net.train(was_training)
+    if losses:
+        summary["loss"] = float(np.mean(losses))
+    return summary
+
+
+def fit(settings: Settings, resume: bool = False, command: str | None = None) -> FitResult:
+    """Train (or resume) the run in ``settings.run_dir``; see the module docstring."""
+    device = resolve_device(settings.device)
+    rank, world, device = _setup_distributed(device)
+    run_dir = Path(settings.run_dir)
+    ckpt_path = run_dir / CHECKPOINT_NAME
+    shards = resolve_shards(settings.shards)
+    if ckpt_path.exists() and not resume:
+        raise InvalidInputError(f"{ckpt_path} exists: pass --resume to continue it, or choose a new run directory")
+    command = command or shlex.join([os.path.basename(sys.executable), *sys.argv])
+    seed_everything(settings.seed)
+
+    if resume:
+        ckpt = load_checkpoint(ckpt_path)
+        classes_d, mean_pose, label_errors = ckpt["classes"], ckpt["mean_pose"], ckpt.get("label_errors", {})
+        num_classes = ckpt["num_classes"]
+    else:
+        ckpt = None
+        classes_d, mean_pose, label_errors = _fit_classes(settings, shards, rank, world)
+        num_classes = len(classes_d["counts"]) if classes_d is not None else settings.num_classes
+    classes = PoseClasses(np.asarray(classes_d["means_3d"]), np.asarray(classes_d["means_2d"]),
+                          np.asarray(classes_d["counts"])) if classes_d is not None else None
+
+    net = build_model(settings.arch, settings.head, num_classes).to(device)
+    optimiser = torch.optim.AdamW(net.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimiser, lambda s: lr_factor(s, settings.warmup_steps, settings.decay_steps))
+    step, epoch, batch_in_epoch = 0, 0, 0
+    if ckpt is not None:
+        net.load_state_dict(ckpt["model"])
+        optimiser.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        step, epoch, batch_in_epoch = ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"]
+        set_rng_state(ckpt["rng"])
+    start_step = step
+    # The first command made the run; resumes are appended.
+    commands = [*ckpt["commands"], command] if ckpt is not None else [command]
+    model = nn.parallel.DistributedDataParallel(net) if world > 1 else net
+
+    augment = Augment(settings.flip_prob, settings.colour_jitter, settings.scale_jitter)
+    train_stream = ShardStream(shards, "train", settings.val_fraction, classes, augment,
+                               settings.shuffle_buffer, settings.seed)
+    val_stream = ShardStream(shards, "val", settings.val_fraction, classes, rank=0, world_size=1)  # rank 0: all of it
+    val_loader = make_loader(val_stream, settings.batch_size, 0, drop_last=False)
+
+    is_main = rank == 0
+    if is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if classes is not None and not resume:
+            save_classes(run_dir / "classes.npz", classes)
+    manifests = describe_manifests(settings.shards)
+    log_path = run_dir / METRICS_NAME
+    last_log: dict = {}
+    val: dict = ckpt.get("val", {}) if ckpt is not None else {}
+
+    def log(record: dict) -> None:
+        if is_main:
+            with open(log_path, "a") as f:
+                f.write(json.dumps(record) + "\n")
+
+    def save() -> None:
+        if not is_main:
+            return
+        _save_atomic({
+            "format": CHECKPOINT_FORMAT, "step": step, "epoch": epoch, "batch_in_epoch": batch_in_epoch,
+            "arch": settings.arch, "head": settings.head, "num_classes": num_classes,
+            "model": net.state_dict(), "optimizer": optimiser.state_dict(), "scheduler": scheduler.state_dict(),
+            "rng": rng_state(), "settings": settings.model_dump(mode="json"),
+            "classes": classes_d, "mean_pose": mean_pose, "label_errors": label_errors,
+            "manifests": manifests, "commands": commands, "seed": settings.seed, "val": val,
+            "data_errors": train_stream.error_counts(),
+        }, ckpt_path)
+
+    def run_validation() -> None:
+        nonlocal val
+        if is_main:
+            val = validate(net, classes, val_loader, device, settings.val_batches)
+            log({"step": step, "val": val})
+
+    net.train()
+    bar = tqdm(total=settings.max_steps, initial=step, desc="fit", unit="step", disable=not is_main,
+               dynamic_ncols=True)
+    window_start, window_images = time.perf_counter(), 0
+    while step < settings.max_steps:
+        train_stream.set_epoch(epoch, batch_in_epoch, settings.batch_size)
+        loader = make_loader(train_stream, settings.batch_size, settings.num_workers, drop_last=True,
+                             generator=torch.Generator().manual_seed(settings.seed * 1000003 + epoch))
+        batches_this_pass = 0
+        for batch in loader:
+            loss, extra = batch_loss(model, settings.head, batch, device)
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            scheduler.step()
+            step += 1
+            batch_in_epoch += 1
+            batches_this_pass += 1
+            window_images += len(batch["image"])
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss.item():.4f}", epoch=epoch)
+            if step % settings.log_every == 0 or step == settings.max_steps:
+                now = time.perf_counter()
+                last_log = {"step": step, "epoch": epoch, "loss": loss.item(), **extra,
+                            "lr": scheduler.get_last_lr()[0],
+                            "images_per_s": window_images / max(now - window_start, 1e-9),
+                            "skipped": train_stream.error_counts()}
+                log(last_log)
+                window_start, window_images = now, 0
+            if step % settings.eval_every == 0:
+                run_validation()
+            if step % settings.checkpoint_every == 0:
+                save()
+            if step >= settings.max_steps:
+                break
+        else:
+            if batches_this_pass == 0 and batch_in_epoch == 0:
+                raise DataSourceError(str(settings.shards[0]), "an epoch gave no full training batch "
+                                      f"(batch_size {settings.batch_size}; skipped: {train_stream.error_counts()})")
+            epoch, batch_in_epoch = epoch + 1, 0
+    bar.close()
+    if step > start_step or not val:
+        run_validation()
+    save()
+    if world > 1:
+        torch.distributed.barrier()
+    return FitResult(run_dir, ckpt_path, start_step, step, num_classes, last_log, val)

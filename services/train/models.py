@@ -1,0 +1,179 @@
+"""The networks: two backbones, two heads, one interface (``build_model``).
+
+Every model takes ``image`` (B, 3, 220, 220) float32, RGB, values 0..255, and
+normalises it inside (``IMAGE_MEAN``/``IMAGE_STD``, stored in the model card),
+so that the exported graph needs no preprocessing beyond resizing.
+
+Backbones (``arch``):
+- ``alexnet``: the paper's network (section 3, after DeepPose): the AlexNet
+  convolution stack (96-256-384-384-256, with local response normalisation and
+  max pooling), two 4096-wide fully connected layers with dropout, trained
+  from scratch. About 47 M parameters before the output layer; at 220 x 220 the
+  last feature map is 256 x 5 x 5.
+- ``compact``: a faster network for CPU training and serving. The input is
+  average-pooled to 110 x 110 inside the net, then seven 3x3 convolutions with
+  batch norm and ReLU (four of them strided) reach 192 x 7 x 7; a 1x1
+  convolution to 64 channels keeps the spatial layout (where the limbs are)
+  for one 256-wide fully connected layer. About 1.5 M parameters before the
+  output layer (2.8 M in all at K = 5000) and 0.15 GFLOP per image.
+
+Heads (``head``):
+- ``classifier``: K logits over the pose classes (softmax, cross-entropy).
+- ``regressor``: the paper's holistic baseline, 70 numbers: the 3D pose and
+  the 2D pose concatenated, each normalised to about [-1, 1]
+  (``encode_regression_targets``): 3D in metres divided by
+  ``POSE_3D_RANGE_M`` (1.2 m: a torso-centred joint rarely lies further from
+  the torso centre along one axis), 2D as (u / 220) * 2 - 1. The output is
+  linear (no clipping), trained with a mean squared error.
+
+``ExportGraph`` wraps a trained model with what the served ONNX graph adds:
+softmax, top-k and the gather of the class-mean poses (or the regression
+de-normalisation), producing the four outputs of the model-card contract.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from shared.camera import CROP_SIZE
+from shared.skeleton import NUM_JOINTS
+
+ARCHS = ("alexnet", "compact")
+HEADS = ("classifier", "regressor")
+#: Per-channel RGB statistics (0..255 scale) the graph normalises with (ImageNet's).
+IMAGE_MEAN = (123.675, 116.28, 103.53)
+IMAGE_STD = (58.395, 57.12, 57.375)
+#: The 3D normalisation constant of the regressor: metres / POSE_3D_RANGE_M.
+POSE_3D_RANGE_M = 1.2
+REGRESSION_DIM = NUM_JOINTS * 3 + NUM_JOINTS * 2
+OUTPUT_NAMES = ("scores", "class_ids", "poses_3d", "poses_2d")
+
+
+class Normalise(nn.Module):
+    """(x - mean) / std per channel, for (B, 3, H, W) input in 0..255."""
+
+    def __init__(self, mean: tuple[float, ...] = IMAGE_MEAN, std: tuple[float, ...] = IMAGE_STD) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1))
+        self.register_buffer("std", torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / self.std
+
+
+def _alexnet_features() -> tuple[nn.Module, int]:
+    features = nn.Sequential(
+        nn.Conv2d(3, 96, 11, stride=4, padding=2), nn.ReLU(inplace=True),
+        nn.LocalResponseNorm(5, alpha=1e-4, beta=0.75, k=2.0), nn.MaxPool2d(3, 2),
+        nn.Conv2d(96, 256, 5, padding=2), nn.ReLU(inplace=True),
+        nn.LocalResponseNorm(5, alpha=1e-4, beta=0.75, k=2.0), nn.MaxPool2d(3, 2),
+        nn.Conv2d(256, 384, 3, padding=1), nn.ReLU(inplace=True),
+        nn.Conv2d(384, 384, 3, padding=1), nn.ReLU(inplace=True),
+        nn.Conv2d(384, 256, 3, padding=1), nn.ReLU(inplace=True),
+        nn.MaxPool2d(3, 2),
+        nn.Flatten(),
+        nn.Dropout(0.5), nn.Linear(256 * 5 * 5, 4096), nn.ReLU(inplace=True),
+        nn.Dropout(0.5), nn.Linear(4096, 4096), nn.ReLU(inplace=True),
+    )
+    return features, 4096
+
+
+def _conv_bn(cin: int, cout: int, stride: int = 1, kernel: int = 3) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, kernel, stride, kernel // 2, bias=False),
+                         nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+def _compact_features() -> tuple[nn.Module, int]:
+    features = nn.Sequential(
+        nn.AvgPool2d(2),                       # 220 -> 110
+        _conv_bn(3, 24, 2),                    # 55
+        _conv_bn(24, 48, 2), _conv_bn(48, 48),     # 28
+        _conv_bn(48, 96, 2), _conv_bn(96, 96),     # 14
+        _conv_bn(96, 192, 2), _conv_bn(192, 192),  # 7
+        _conv_bn(192, 64, 1, kernel=1),
+        nn.Flatten(),
+        nn.Linear(64 * 7 * 7, 256, bias=False), nn.BatchNorm1d(256), nn.ReLU(inplace=True),
+        nn.Dropout(0.2),
+    )
+    return features, 256
+
+
+class PoseNet(nn.Module):
+    """normalise -> backbone -> linear output layer.
+
+    forward(image (B, 3, 220, 220) float32 RGB 0..255) -> (B, num_outputs):
+    class logits (classifier) or normalised poses (regressor).
+    """
+
+    def __init__(self, arch: str, head: str, num_classes: int) -> None:
+        super().__init__()
+        if arch not in ARCHS:
+            raise ValueError(f"unknown architecture {arch!r}; choose one of {ARCHS}")
+        if head not in HEADS:
+            raise ValueError(f"unknown head {head!r}; choose one of {HEADS}")
+        self.arch, self.head_type, self.num_classes = arch, head, num_classes
+        self.normalise = Normalise()
+        self.features, width = _alexnet_features() if arch == "alexnet" else _compact_features()
+        self.output = nn.Linear(width, num_outputs(head, num_classes))
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        return self.output(self.features(self.normalise(image)))
+
+
+def num_outputs(head: str, num_classes: int) -> int:
+    """Width of the output layer: K for a classifier, 70 for the regressor."""
+    return num_classes if head == "classifier" else REGRESSION_DIM
+
+
+def build_model(arch: str, head: str = "classifier", num_classes: int = 5000) -> PoseNet:
+    """The one constructor of every model (see the module docstring)."""
+    return PoseNet(arch, head, num_classes)
+
+
+def encode_regression_targets(pose_3d: torch.Tensor, pose_2d: torch.Tensor) -> torch.Tensor:
+    """(B, 14, 3) mm and (B, 14, 2) px (220 box) -> (B, 70), each part in about [-1, 1]."""
+    p3 = pose_3d / (1000.0 * POSE_3D_RANGE_M)
+    p2 = pose_2d / CROP_SIZE * 2.0 - 1.0
+    return torch.cat([p3.flatten(1), p2.flatten(1)], dim=1)
+
+
+def decode_regression(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, 70) -> (pose_3d (B, 14, 3) mm, pose_2d (B, 14, 2) px); inverse of the encoding."""
+    n3 = NUM_JOINTS * 3
+    pose_3d = out[:, :n3].reshape(-1, NUM_JOINTS, 3) * (1000.0 * POSE_3D_RANGE_M)
+    pose_2d = (out[:, n3:].reshape(-1, NUM_JOINTS, 2) + 1.0) * (CROP_SIZE / 2.0)
+    return pose_3d, pose_2d
+
+
+class ExportGraph(nn.Module):
+    """A trained PoseNet plus the answer stage of the served graph.
+
+    forward(image (B, 3, 220, 220) float32 RGB 0..255) -> (scores (B, T)
+    float32 softmax probabilities, sorted descending; class_ids (B, T) int64;
+    poses_3d (B, T, 14, 3) mm; poses_2d (B, T, 14, 2) px in the 220 box).
+    Classifier: T = min(top_k, K) and the poses are the class means. Regressor:
+    T = 1, scores 1.0, class_ids -1, and the poses are the de-normalised output.
+    """
+
+    def __init__(self, net: PoseNet, means_3d: torch.Tensor | None = None,
+                 means_2d: torch.Tensor | None = None, top_k: int = 50) -> None:
+        super().__init__()
+        self.net = net
+        self.classifier = net.head_type == "classifier"
+        if self.classifier:
+            if means_3d is None or means_2d is None or len(means_3d) != net.num_classes:
+                raise ValueError("a classifier export needs K class-mean 3D and 2D poses")
+            self.register_buffer("means_3d", means_3d.to(torch.float32).clone())
+            self.register_buffer("means_2d", means_2d.to(torch.float32).clone())
+        self.top_k = min(top_k, net.num_classes) if self.classifier else 1
+
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        out = self.net(image)
+        if self.classifier:
+            scores, class_ids = torch.topk(torch.softmax(out, dim=1), self.top_k, dim=1)
+            return scores, class_ids, self.means_3d[class_ids], self.means_2d[class_ids]
+        pose_3d, pose_2d = decode_regression(out)
+        scores = torch.ones_like(out[:, :1])
+        class_ids = (torch.zeros_like(out[:, :1]) - 1.0).to(torch.int64)
+        return scores, class_ids, pose_3d.unsqueeze(1), pose_2d.unsqueeze(1)

@@ -1,0 +1,146 @@
+import numpy as np
+import pytest
+
+from services.train import data
+from shared.camera import view_pose
+from shared.clustering import PoseClasses
+from shared.errors import DataSourceError
+from shared.shards import ShardWriter, encode_jpeg, list_shards
+from shared.skeleton import JOINT_INDEX
+from tests.services.train.toydata import POSE_NAMES, base_poses, make_sample
+
+
+def _ids(stream, **loader):
+    return [i for batch in data.make_loader(stream, drop_last=False, **loader) for i in batch["id"]]
+
+
+def test_missing_or_empty_shard_directory_is_a_clear_error(tmp_path):
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "shard-00000.tar.tmp-1").write_bytes(b"half written")
+    with pytest.raises(DataSourceError, match="holds no"):
+        data.resolve_shards([tmp_path / "empty"])
+    with pytest.raises(DataSourceError, match="does not exist"):
+        data.resolve_shards([tmp_path / "absent"])
+    with pytest.raises(DataSourceError, match="no shard directory"):
+        data.resolve_shards([])
+
+
+def test_several_directories_are_read_in_order(toy_shards, tmp_path):
+    from tests.services.train.toydata import write_toy_shards
+
+    other = write_toy_shards(tmp_path / "more", 4, 1, seed=5)
+    assert data.resolve_shards([toy_shards, tmp_path / "more"]) == list_shards(toy_shards) + other
+
+
+def test_corrupt_shards_and_samples_are_skipped_and_counted(tmp_path):
+    rng = np.random.default_rng(0)
+    good = [make_sample(rng, i % 4, i) for i in range(3)]
+    with ShardWriter(tmp_path / "shard-00000.tar") as w:
+        for i, s in enumerate(good):
+            w.write(f"good{i}", encode_jpeg(s.image), s.label())
+        w.write("badjpeg", b"not a jpeg", good[0].label())
+        w.write("badlabel", encode_jpeg(good[0].image), {**good[0].label(), "pose_2d": [[0, 0]] * 13})
+    (tmp_path / "shard-00001.tar").write_bytes(b"this is no tar file" * 100)
+    stream = data.ShardStream(data.resolve_shards([tmp_path]), split="all")
+    assert _ids(stream, batch_size=2, num_workers=0) == [f"shard-00000/good{i}" for i in range(3)]
+    assert stream.error_counts() == {"bad_shard": 1, "bad_sample": 0, "bad_image": 1, "bad_label": 1}
+
+
+def test_a_truncated_shard_does_not_stop_the_stream(toy_shards, tmp_path):
+    shards = list_shards(toy_shards)
+    blob = shards[0].read_bytes()
+    (tmp_path / "shard-00000.tar").write_bytes(blob[: len(blob) // 2])
+    (tmp_path / "shard-00001.tar").write_bytes(shards[1].read_bytes())
+    stream = data.ShardStream(data.resolve_shards([tmp_path]), split="all")
+    ids = _ids(stream, batch_size=8, num_workers=0)
+    assert sum(i.startswith("shard-00001/") for i in ids) == 24  # the whole good shard
+    assert 0 < sum(i.startswith("shard-00000/") for i in ids) < 24
+    errors = stream.error_counts()
+    assert errors["bad_shard"] + errors["bad_sample"] >= 1
+
+
+def test_train_and_val_split_the_mocap_poses(toy_shards):
+    shards = data.resolve_shards([toy_shards])
+    train = data.read_labels(shards, "train", 0.25).ids
+    val = data.read_labels(shards, "val", 0.25).ids
+    assert not set(train) & set(val) and len(train) + len(val) == 96 and 10 < len(val) < 40
+    # The split follows the MoCap pose, not the view or the key.
+    label = {"mocap": {"id": "cmu/02_01", "frame": 7}}
+    assert data.split_fraction(label, "a") == data.split_fraction(dict(label, camera={}), "b")
+
+
+@pytest.mark.parametrize("num_shards", [4, 1])
+def test_workers_share_the_samples_exactly_once(toy_shards, tmp_path, num_shards):
+    shards = data.resolve_shards([toy_shards])
+    if num_shards == 1:  # fewer shards than workers: the workers split samples instead
+        shards = shards[:1]
+    want = _ids(data.ShardStream(shards, split="all"), batch_size=4, num_workers=0)
+    got = _ids(data.ShardStream(shards, split="all", shuffle_buffer=8, seed=3), batch_size=4, num_workers=2)
+    assert sorted(got) == sorted(want) and len(got) == len(set(got))
+    two_ranks = [_ids(data.ShardStream(shards, split="all", rank=r, world_size=2), batch_size=4, num_workers=0)
+                 for r in range(2)]
+    assert sorted(two_ranks[0] + two_ranks[1]) == sorted(want) and not set(two_ranks[0]) & set(two_ranks[1])
+
+
+@pytest.mark.parametrize("num_workers", [0, 2])
+def test_skipping_batches_resumes_the_same_stream(toy_shards, num_workers):
+    shards = data.resolve_shards([toy_shards])
+
+    def batches(skip):
+        stream = data.ShardStream(shards, "train", 0.2, augment=data.Augment(), shuffle_buffer=16, seed=1)
+        stream.set_epoch(2, skip, 4)
+        return [(b["id"], b["image"].sum().item()) for b in
+                data.make_loader(stream, 4, num_workers, drop_last=True)]
+
+    full = batches(0)
+    assert batches(3) == full[3:]
+
+
+def test_mirror_known_answer_and_twice_is_identity():
+    rng = np.random.default_rng(0)
+    s = make_sample(rng, POSE_NAMES.index("right_arm_up"), 0)
+    vis = np.arange(14) % 3 > 0
+    image, p2, p3, v = data.mirror_sample(s.image, s.pose_2d, s.pose_3d, vis)
+    rw, lw = JOINT_INDEX["r_wrist"], JOINT_INDEX["l_wrist"]
+    # The mirrored person's left wrist is where the right one was, reflected.
+    np.testing.assert_allclose(p2[lw], [219.0 - s.pose_2d[rw, 0], s.pose_2d[rw, 1]])
+    np.testing.assert_allclose(p3[lw], [-s.pose_3d[rw, 0], s.pose_3d[rw, 1], s.pose_3d[rw, 2]])
+    assert v[lw] == vis[rw] and v[rw] == vis[lw]
+    np.testing.assert_array_equal(image[:, 0], s.image[:, 219])
+    back = data.mirror_sample(image, p2, p3, v)
+    np.testing.assert_array_equal(back[0], s.image)
+    np.testing.assert_allclose(back[1], s.pose_2d, atol=1e-4)  # float32 round trip of 219 - u
+    np.testing.assert_array_equal(back[2], s.pose_3d)
+    np.testing.assert_array_equal(back[3], vis)
+
+
+def test_a_flipped_sample_gets_the_class_of_its_flipped_pose(tmp_path):
+    # Classes: stand, right arm up, and its mirror image (left arm up), in the camera frame.
+    stand, right_up = (view_pose(base_poses()[POSE_NAMES.index(n)], 0.0, 0.0, 6000.0)[0]
+                       for n in ("stand", "right_arm_up"))
+    left_up = data.mirror_sample(np.zeros((220, 220, 3), np.uint8), np.zeros((14, 2)), right_up, np.ones(14))[2]
+    means = np.stack([stand, right_up, left_up]).astype(np.float32)
+    classes = PoseClasses(means, np.zeros((3, 14, 2), np.float32), np.ones(3, np.int64))
+    rng = np.random.default_rng(1)
+    with ShardWriter(tmp_path / "shard-00000.tar") as w:
+        for i in range(4):
+            s = make_sample(rng, POSE_NAMES.index("right_arm_up"), i)
+            w.write(f"{i}", encode_jpeg(s.image), s.label())
+    shards = data.resolve_shards([tmp_path])
+    plain = data.ShardStream(shards, "all", classes=classes)
+    flipped = data.ShardStream(shards, "all", classes=classes, augment=data.Augment(1.0, 0.0, 0.0))
+    assert [int(x["label"]) for x in plain] == [1] * 4
+    items = list(flipped)
+    assert [int(x["label"]) for x in items] == [2] * 4
+    # The image was mirrored with the labels: the right wrist is drawn where pose_2d says.
+    assert items[0]["pose_2d"][JOINT_INDEX["l_wrist"], 1] < items[0]["pose_2d"][JOINT_INDEX["l_hip"], 1] - 50
+
+
+def test_zoom_moves_the_2d_pose_with_the_image():
+    image = np.zeros((220, 220, 3), np.uint8)
+    image[50, 60] = 255
+    pose = np.tile([[60.0, 50.0]], (14, 1))
+    zoomed, moved = data.zoom_sample(image, pose, 1.1)
+    u, v = np.round(moved[0]).astype(int)
+    assert zoomed[v, u].max() > 100
+    np.testing.assert_allclose(moved[0], [109.5 + 1.1 * (60 - 109.5), 109.5 + 1.1 * (50 - 109.5)])

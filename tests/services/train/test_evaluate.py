@@ -1,0 +1,136 @@
+import json
+
+import numpy as np
+import pytest
+
+from services.train import evaluate
+from services.train.data import read_labels, resolve_shards
+from services.train.export import export_model
+from shared import sources
+from shared.camera import apply_affine, box_to_crop_affine, normalisation_box
+from shared.errors import DataSourceError, InvalidInputError
+from shared.skeleton import JOINT_INDEX
+from tests.support import REPO
+from tests.services.train.toydata import base_poses
+
+
+def test_evaluation_known_answer_top1_oracle_and_classes():
+    rng = np.random.default_rng(0)
+    gt_2d, gt_3d = rng.uniform(0, 220, (2, 14, 2)), rng.normal(0, 300, (2, 14, 3))
+    visible = np.ones((2, 14), bool)
+    visible[0, JOINT_INDEX["head_top"]] = False
+    out = {"poses_2d": np.stack([gt_2d + [3.0, 4.0], gt_2d], axis=1),      # hypothesis 0: 5 px off
+           "poses_3d": np.stack([gt_3d + [30.0, 40.0, 0.0], gt_3d], axis=1),  # 50 mm off, a translation
+           "class_ids": np.array([[2, 1], [1, 2]]), "scores": np.array([[0.6, 0.4], [0.7, 0.3]])}
+    ev = evaluate.Evaluation()
+    ev.add(out, gt_2d, visible, gt_3d, gt_class=np.array([1, 1]))
+    s = ev.summary()
+    assert s["samples"] == 2 and s["k"] == 2
+    assert s["pose_2d_px"]["top1"]["all"] == pytest.approx(5.0)
+    assert s["pose_2d_px"]["oracle"]["all"] == pytest.approx(0.0)
+    assert np.isfinite(s["pose_2d_px"]["top1"]["head"])  # the second person's head is visible
+    assert s["mpjpe_mm"] == pytest.approx({"top1": 50.0, "oracle": 0.0})
+    assert s["pa_mpjpe_mm"]["top1"] == pytest.approx(0.0, abs=1e-6)
+    assert s["class_accuracy"] == pytest.approx({"top1": 0.5, "top_k": 1.0})
+    ev1 = evaluate.Evaluation(k=1)  # the oracle may only pick the first hypothesis
+    ev1.add(out, gt_2d, visible, gt_3d)
+    assert ev1.summary()["pose_2d_px"]["oracle"]["all"] == pytest.approx(5.0)
+
+
+def test_trained_model_beats_the_mean_pose_baseline(trained_run):
+    result, settings = trained_run
+    shards = resolve_shards(settings.shards)
+    labels = read_labels(shards, "train", settings.val_fraction)
+    baseline = evaluate.MeanPosePredictor(labels.poses_2d.mean(0), labels.poses_3d.mean(0))
+    model = evaluate.TorchPredictor.from_checkpoint(result.checkpoint)
+    base = evaluate.evaluate_shards(baseline, shards, "val", settings.val_fraction, batch_size=16)
+    ours = evaluate.evaluate_shards(model, shards, "val", settings.val_fraction, batch_size=16)
+    assert base["samples"] == ours["samples"] == result.val["samples"]
+    assert ours["pose_2d_px"]["top1"]["all"] < base["pose_2d_px"]["top1"]["all"]
+    assert ours["mpjpe_mm"]["top1"] < base["mpjpe_mm"]["top1"]
+    assert ours["class_accuracy"]["top1"] == pytest.approx(result.val["class_accuracy"]["top1"])
+
+
+def _pool():
+    """Two real images holding the same 2D pose at different positions and scales."""
+    pose = base_poses()[1][:, [0, 2]] * np.array([1.0, -1.0]) / 10.0  # x and -z (image y down), 0.1 px/mm
+    placed = [2.0 * pose + [150.0, 420.0], 0.7 * pose + [90.0, 200.0]]
+    images = []
+    for size, p in zip([(460, 300), (260, 180)], placed):
+        im = np.zeros(size + (3,), np.uint8)
+        for u, v in np.round(p).astype(int):
+            im[v - 1:v + 2, u - 1:u + 2] = 255
+        images.append(im)
+    crop_pose = apply_affine(pose, box_to_crop_affine(*normalisation_box(pose)))
+    pool = sources.Pool(poses=np.stack(placed).astype(np.float32), visible=np.ones((2, 14), bool),
+                        image_index=np.array([0, 1]), mirrored=np.zeros(2, bool), images=images,
+                        ids=["toy/a", "toy/b"])
+    return pool, crop_pose
+
+
+def test_pool_crops_map_the_ground_truth_into_the_220_frame():
+    pool, crop_pose = _pool()
+    for i in range(2):
+        crop, gt = evaluate.crop_pool_entry(pool, i)
+        assert crop.shape == (220, 220, 3)
+        np.testing.assert_allclose(gt, crop_pose, atol=1e-3)  # the box is similarity-invariant
+        u, v = np.round(gt[JOINT_INDEX["head_top"]]).astype(int)
+        assert crop[v, u].max() > 60  # the drawn joint is where the mapped ground truth says
+
+
+def test_pool_evaluation_with_include_ids():
+    pool, crop_pose = _pool()
+    exact = evaluate.MeanPosePredictor(crop_pose, np.zeros((14, 3)))
+    s = evaluate.evaluate_pool(exact, pool)
+    assert s["samples"] == 2 and s["pose_2d_px"]["top1"]["all"] == pytest.approx(0.0, abs=1e-3)
+    assert "mpjpe_mm" not in s  # no 3D ground truth in a 2D image set
+    assert evaluate.evaluate_pool(exact, pool, include_ids={"toy/b", "other/x"})["samples"] == 1
+    with pytest.raises(InvalidInputError, match="none of the 1 requested ids"):
+        evaluate.evaluate_pool(exact, pool, include_ids={"lspet/im00001"})
+
+
+def test_id_lists_are_read_as_a_list_or_an_ids_object(tmp_path):
+    (tmp_path / "a.json").write_text(json.dumps(["x", "y"]))
+    (tmp_path / "b.json").write_text(json.dumps({"source": "lspet", "ids": ["z"]}))
+    (tmp_path / "c.json").write_text(json.dumps({"ids": [1, 2]}))
+    assert evaluate.read_id_list(tmp_path / "a.json") == {"x", "y"}
+    assert evaluate.read_id_list(tmp_path / "b.json") == {"z"}
+    with pytest.raises(DataSourceError):
+        evaluate.read_id_list(tmp_path / "c.json")
+    assert evaluate.read_id_list(REPO / "recipes" / "default" / "val_ids.json")
+
+
+def test_run_eval_onnx_checkpoint_and_baseline_on_shards(trained_run, tmp_path):
+    result, settings = trained_run
+    export_model(result.checkpoint, tmp_path / "model")
+    report = evaluate.run_eval(model_dir=tmp_path / "model", checkpoint=result.checkpoint, baseline=True,
+                               shards=settings.shards, val_fraction=settings.val_fraction,
+                               out=tmp_path / "eval.json", batch_size=16)
+    names = list(report["results"])
+    assert [n.split("/", 1)[1].split(":")[0] for n in names] == ["onnx", "torch", "mean-pose"]
+    onnx_res, torch_res, base = (report["results"][n] for n in names)
+    # The shipped graph and the checkpoint are one model.
+    assert onnx_res["pose_2d_px"]["top1"]["all"] == pytest.approx(torch_res["pose_2d_px"]["top1"]["all"], abs=1e-3)
+    assert base["k"] == 1 and base["pose_2d_px"]["top1"]["all"] == base["pose_2d_px"]["oracle"]["all"]
+    assert json.loads((tmp_path / "eval.json").read_text())["results"].keys() == report["results"].keys()
+    assert "best-of-4" in report["table"] and "mean-pose" in report["table"]
+
+
+def test_run_eval_needs_something_to_evaluate(toy_shards):
+    with pytest.raises(InvalidInputError, match="nothing to evaluate"):
+        evaluate.run_eval(shards=[toy_shards])
+
+
+@pytest.mark.skipif(not hasattr(sources, "load_pool"), reason="shared.sources.load_pool not written yet")
+def test_run_eval_on_the_in_repo_lsp_sample(trained_run, tmp_path):
+    result, _ = trained_run
+    export_model(result.checkpoint, tmp_path / "model")
+    ids = tmp_path / "ids.json"
+    ids.write_text(json.dumps({"ids": []}))
+    folder = REPO / "data" / "sample" / "lspet-sample"
+    pool = sources.load_pool([("lsp", folder)], mirror=False)
+    ids.write_text(json.dumps(list(pool.ids[:20])))
+    report = evaluate.run_eval(model_dir=tmp_path / "model", lsp=folder, include_ids=ids)
+    (res,) = report["results"].values()
+    assert res["samples"] + res["skipped"]["too_few_visible_joints"] == 20
+    assert 0 < res["pose_2d_px"]["top1"]["all"] < 220

@@ -1,0 +1,65 @@
+import json
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from services.train.export import export_model, export_onnx
+from services.train.models import ExportGraph, build_model
+from shared.errors import ModelCardError
+from shared.modelcard import OUTPUT_NAMES, load_model_card
+from shared.skeleton import JOINTS
+
+
+def _graph(arch, head, k=7, seed=0):
+    torch.manual_seed(seed)
+    net = build_model(arch, head, k).eval()
+    if head == "regressor":
+        return ExportGraph(net)
+    return ExportGraph(net, torch.randn(k, 14, 3) * 300, torch.rand(k, 14, 2) * 220, top_k=50)
+
+
+@pytest.mark.parametrize("arch,head", [("compact", "classifier"), ("compact", "regressor"),
+                                       ("alexnet", "classifier"), ("alexnet", "regressor")])
+def test_onnx_and_torch_agree(tmp_path, arch, head):
+    graph = _graph(arch, head).eval()
+    export_onnx(graph, tmp_path / "model.onnx")
+    session = ort.InferenceSession(str(tmp_path / "model.onnx"), providers=["CPUExecutionProvider"])
+    assert [o.name for o in session.get_outputs()] == list(OUTPUT_NAMES)
+    x = np.random.default_rng(1).uniform(0, 255, (3, 3, 220, 220)).astype(np.float32)  # batch 3 != traced 2
+    got = session.run(None, {"image": x})
+    with torch.no_grad():
+        want = [t.numpy() for t in graph(torch.from_numpy(x))]
+    t = 7 if head == "classifier" else 1
+    assert [g.shape for g in got] == [(3, t), (3, t), (3, t, 14, 3), (3, t, 14, 2)]
+    np.testing.assert_allclose(got[0], want[0], atol=1e-4)
+    np.testing.assert_array_equal(got[1], want[1])
+    np.testing.assert_allclose(got[2], want[2], rtol=1e-4, atol=1e-2)
+    np.testing.assert_allclose(got[3], want[3], rtol=1e-4, atol=1e-3)
+    if head == "regressor":
+        assert (got[0] == 1.0).all() and (got[1] == -1).all()
+
+
+def test_export_of_a_trained_run_writes_a_valid_card(trained_run, tmp_path):
+    result, settings = trained_run
+    card = export_model(result.checkpoint, tmp_path / "model", model_id="toy-pose")
+    assert card == load_model_card(tmp_path / "model")
+    assert card["id"] == "toy-pose" and card["architecture"] == "compact" and card["head"] == "classifier"
+    assert card["num_classes"] == 4 and card["top_k"] == 4 and card["joints"] == list(JOINTS)
+    assert card["input"]["shape"] == [None, 3, 220, 220] and len(card["input"]["mean"]) == 3
+    assert card["training"]["steps"] == 16 and card["training"]["seed"] == 0
+    assert card["training"]["command"] == "pytest trained_run"
+    assert card["training"]["manifests"] == [{"path": str(settings.shards[0] / "manifest.json"), "sha256": None}]
+    assert card["metrics"]["validation"]["class_accuracy"]["top1"] == result.val["class_accuracy"]["top1"]
+    assert card["version"] == card["onnx_sha256"][:12]
+
+
+def test_a_card_edited_after_export_is_refused(trained_run, tmp_path):
+    result, _ = trained_run
+    export_model(result.checkpoint, tmp_path / "model")
+    card = json.loads((tmp_path / "model" / "model.json").read_text())
+    card["num_classes"] = 5000  # T would have to be 50
+    (tmp_path / "model" / "model.json").write_text(json.dumps(card))
+    with pytest.raises(ModelCardError, match="top_k"):
+        load_model_card(tmp_path / "model")

@@ -1,0 +1,69 @@
+import json
+
+import pytest
+import torch
+
+from services.train.fit import fit, load_checkpoint, lr_factor, resume_settings
+from shared.errors import DataSourceError, InvalidInputError
+from tests.services.train.conftest import TOY_CLASSES, toy_settings
+
+
+def _logged(run_dir):
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_loss_falls_and_validation_beats_chance(trained_run):
+    result, settings = trained_run
+    steps = [r for r in _logged(settings.run_dir) if "loss" in r and "val" not in r]
+    assert [r["step"] for r in steps] == list(range(2, 17, 2))
+    assert steps[-1]["loss"] < 0.5 * steps[0]["loss"]
+    assert result.num_classes == TOY_CLASSES
+    val = result.val
+    assert val["samples"] > 0
+    assert val["class_accuracy"]["top1"] > 2.0 / TOY_CLASSES  # chance is 1/K
+    assert 0.0 <= val["pose_2d_px"]["oracle"]["all"] <= val["pose_2d_px"]["top1"]["all"] < 220.0
+    assert 0.0 <= val["mpjpe_mm"]["oracle"] <= val["mpjpe_mm"]["top1"]
+    assert set(val["pose_2d_px"]["top1"]) >= {"feet", "knees", "hips", "hands", "elbows", "shoulders", "head"}
+
+
+def test_resume_continues_from_the_same_step_with_the_same_state(toy_shards, tmp_path):
+    common = dict(max_steps=6, flip_prob=0.5, checkpoint_every=3)
+    straight = fit(toy_settings(toy_shards, tmp_path / "a", **common))
+    cut = fit(toy_settings(toy_shards, tmp_path / "b", **{**common, "max_steps": 3}))
+    assert (cut.start_step, cut.step) == (0, 3)
+    assert load_checkpoint(tmp_path / "b")["step"] == 3
+
+    resumed = fit(resume_settings(tmp_path / "b", {"max_steps": 6}), resume=True)
+    assert (resumed.start_step, resumed.step) == (3, 6)
+    logged = [r["step"] for r in _logged(tmp_path / "b") if "loss" in r and "val" not in r]
+    assert logged == [2, 3, 4, 6]  # log_every=2, plus the last step of the cut run
+    # Same optimiser state, RNG and data position: the weights equal the uninterrupted run's.
+    a, b = load_checkpoint(tmp_path / "a")["model"], load_checkpoint(tmp_path / "b")["model"]
+    for name in a:
+        torch.testing.assert_close(b[name], a[name], rtol=1e-5, atol=1e-6, msg=name)
+
+
+def test_a_finished_run_is_not_overwritten_and_locked_settings_stay(trained_run):
+    _, settings = trained_run
+    with pytest.raises(InvalidInputError, match="--resume"):
+        fit(settings)
+    with pytest.raises(InvalidInputError, match="num_classes"):
+        resume_settings(settings.run_dir, {"num_classes": 7})
+
+
+def test_k_larger_than_the_training_set_is_a_clear_error(toy_shards, tmp_path):
+    with pytest.raises(InvalidInputError, match="K = 500 pose classes but only"):
+        fit(toy_settings(toy_shards, tmp_path / "r", num_classes=500))
+
+
+def test_empty_shard_directory_is_a_clear_error(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DataSourceError, match="holds no"):
+        fit(toy_settings(tmp_path / "empty", tmp_path / "r"))
+
+
+def test_lr_schedule_warms_up_then_decays_to_the_floor():
+    assert lr_factor(0, 4, 100) == pytest.approx(0.25)
+    assert lr_factor(4, 4, 100) == pytest.approx(1.0)
+    assert lr_factor(100, 4, 100) == pytest.approx(0.01)
+    assert lr_factor(10_000, 4, 100) == pytest.approx(0.01)

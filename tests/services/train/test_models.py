@@ -1,0 +1,59 @@
+import pytest
+import torch
+
+from services.train import models
+
+
+@pytest.mark.parametrize("arch", models.ARCHS)
+@pytest.mark.parametrize("head", models.HEADS)
+def test_output_width_of_every_model(arch, head):
+    net = models.build_model(arch, head, num_classes=9).eval()
+    out = net(torch.rand(2, 3, 220, 220) * 255)
+    assert out.shape == (2, 9 if head == "classifier" else models.REGRESSION_DIM)
+    assert torch.isfinite(out).all()
+
+
+def test_compact_model_size_for_cpu_serving():
+    n = sum(p.numel() for p in models.build_model("compact", "classifier", 5000).parameters())
+    assert 1e6 < n < 3e6
+
+
+def test_normalisation_is_inside_the_net():
+    net = models.build_model("compact", "classifier", 3)
+    x = torch.tensor(models.IMAGE_MEAN).view(1, 3, 1, 1).expand(1, 3, 4, 4)
+    assert torch.allclose(net.normalise(x), torch.zeros(1, 3, 4, 4), atol=1e-6)
+
+
+def test_regression_encoding_known_values_and_round_trip():
+    pose_3d = torch.zeros(1, 14, 3)
+    pose_3d[0, 0] = torch.tensor([1200.0, -600.0, 0.0])
+    pose_2d = torch.zeros(1, 14, 2)
+    pose_2d[0, 1] = torch.tensor([220.0, 110.0])
+    enc = models.encode_regression_targets(pose_3d, pose_2d)
+    assert enc.shape == (1, 70)
+    assert enc[0, :3].tolist() == pytest.approx([1.0, -0.5, 0.0])
+    assert enc[0, 42:44].tolist() == pytest.approx([-1.0, -1.0])  # u = v = 0
+    assert enc[0, 44:46].tolist() == pytest.approx([1.0, 0.0])
+    back_3d, back_2d = models.decode_regression(enc)
+    torch.testing.assert_close(back_3d, pose_3d)
+    torch.testing.assert_close(back_2d, pose_2d)
+
+
+def test_unknown_architecture_or_head_is_refused():
+    with pytest.raises(ValueError, match="architecture"):
+        models.build_model("resnet", "classifier", 3)
+    with pytest.raises(ValueError, match="head"):
+        models.build_model("compact", "ranker", 3)
+
+
+def test_export_graph_sorts_scores_and_gathers_class_means():
+    net = models.build_model("compact", "classifier", 6).eval()
+    means_3d = torch.arange(6.0).view(6, 1, 1).expand(6, 14, 3)
+    means_2d = torch.arange(6.0).view(6, 1, 1).expand(6, 14, 2) * 10
+    graph = models.ExportGraph(net, means_3d, means_2d, top_k=50).eval()
+    assert graph.top_k == 6  # min(top_k, K)
+    scores, ids, p3, p2 = graph(torch.rand(3, 3, 220, 220) * 255)
+    assert (scores[:, :-1] >= scores[:, 1:]).all() and torch.allclose(scores.sum(1), torch.ones(3))
+    assert ids.dtype == torch.int64 and p3.shape == (3, 6, 14, 3) and p2.shape == (3, 6, 14, 2)
+    torch.testing.assert_close(p3[:, :, 0, 0], ids.float())
+    torch.testing.assert_close(p2[:, :, 5, 1], ids.float() * 10)

@@ -1,0 +1,87 @@
+import numpy as np
+import pytest
+
+from shared import metrics
+from shared.errors import ShapeError
+from shared.skeleton import EVAL_JOINTS, JOINT_GROUPS, JOINT_INDEX
+
+
+def _pose(seed=0, n=None):
+    rng = np.random.default_rng(seed)
+    shape = (14, 3) if n is None else (n, 14, 3)
+    return rng.normal(0, 300, shape)
+
+
+def _rotation(seed):
+    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))
+    return q * np.sign(np.linalg.det(q))  # a proper rotation
+
+
+def test_mpjpe_of_a_known_offset_is_the_offset():
+    gt = _pose()
+    assert metrics.mpjpe(gt + np.array([30.0, 40.0, 0.0]), gt) == pytest.approx(50.0)
+
+
+def test_mpjpe_ignores_the_neck_by_default_and_batches():
+    gt = _pose(n=3)
+    pred = gt.copy()
+    pred[:, JOINT_INDEX["neck"], 0] += 1000.0  # the neck is not evaluated
+    pred[1, JOINT_INDEX["head_top"], 2] += 130.0
+    np.testing.assert_allclose(metrics.mpjpe(pred, gt), [0.0, 10.0, 0.0], atol=1e-9)
+    assert metrics.mpjpe(pred, gt, joints=range(14))[0] == pytest.approx(1000.0 / 14)
+
+
+def test_pa_mpjpe_of_rotated_scaled_translated_copy_is_zero():
+    gt = _pose(1)
+    pred = 1.7 * gt @ _rotation(2).T + np.array([100.0, -50.0, 2000.0])
+    assert metrics.pa_mpjpe(pred, gt) == pytest.approx(0.0, abs=1e-8)
+    assert metrics.mpjpe(pred, gt) > 100.0
+
+
+def test_pa_mpjpe_does_not_undo_a_reflection():
+    gt = _pose(3)
+    mirrored = gt * np.array([-1.0, 1.0, 1.0])
+    assert metrics.pa_mpjpe(mirrored, gt) > 1.0
+
+
+def test_procrustes_matches_scipy_on_a_noisy_copy():
+    from scipy.linalg import orthogonal_procrustes
+
+    gt = _pose(4)[list(EVAL_JOINTS)]
+    pred = 0.8 * gt @ _rotation(5).T + 20.0 + np.random.default_rng(6).normal(0, 30, gt.shape)
+    a, b = pred - pred.mean(0), gt - gt.mean(0)
+    rot, sv_sum = orthogonal_procrustes(a, b)  # the optimum here is a proper rotation
+    want = sv_sum / np.sum(a ** 2) * a @ rot + gt.mean(0)
+    np.testing.assert_allclose(metrics.procrustes_align(pred, gt), want, atol=1e-8)
+
+
+def test_pose_2d_error_by_hand_with_visibility_mask():
+    gt = np.zeros((14, 2))
+    pred = np.zeros((14, 2))
+    pred[JOINT_INDEX["r_ankle"]] = (3.0, 4.0)     # 5 px, visible
+    pred[JOINT_INDEX["l_wrist"]] = (6.0, 8.0)     # 10 px, visible
+    pred[JOINT_INDEX["head_top"]] = (100.0, 0.0)  # occluded: not counted
+    pred[JOINT_INDEX["neck"]] = (50.0, 0.0)       # visible but not evaluated
+    visible = np.ones(14, bool)
+    visible[JOINT_INDEX["head_top"]] = False
+    err = metrics.pose_2d_error(pred, gt, visible)
+    assert np.isnan(err[JOINT_INDEX["head_top"]]) and err[JOINT_INDEX["r_ankle"]] == 5.0
+    # 12 visible evaluated joints: 5 + 10 + 10 zeros.
+    assert metrics.mean_visible_error(err[None]) == pytest.approx(15.0 / 12)
+    groups = metrics.group_errors(err[None])
+    assert list(groups) == list(JOINT_GROUPS) + ["all"]
+    assert groups["feet"] == pytest.approx(2.5) and groups["hands"] == pytest.approx(5.0)
+    assert np.isnan(groups["head"]) and groups["all"] == pytest.approx(15.0 / 12)
+
+
+def test_best_of_k_picks_the_smallest_in_the_first_k():
+    per_hyp = np.array([[3.0, 1.0, 0.5], [np.nan, 2.0, 9.0], [1.0, 2.0, 0.1]])
+    np.testing.assert_array_equal(metrics.best_of_k(per_hyp), [2, 1, 2])
+    np.testing.assert_array_equal(metrics.best_of_k(per_hyp, k=2), [1, 1, 0])
+
+
+def test_shape_errors_name_the_argument():
+    with pytest.raises(ShapeError, match="gt"):
+        metrics.mpjpe(np.zeros((13, 3)), np.zeros((13, 3)))
+    with pytest.raises(ShapeError, match="visible"):
+        metrics.pose_2d_error(np.zeros((14, 2)), np.zeros((14, 2)), np.ones(13, bool))
