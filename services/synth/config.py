@@ -1,0 +1,56 @@
+"""Settings of the synth service (API and workers), from ``SYNTH_*`` variables.
+
+The data and output roots have no sensible default, so a process started
+without them fails at start-up with pydantic's list of missing fields.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import DirectoryPath, Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """One set of settings for ``services.synth.api`` and ``services.synth.worker``."""
+
+    model_config = SettingsConfigDict(env_prefix="SYNTH_", extra="ignore")
+
+    redis_url: str = "redis://127.0.0.1:6379/0"
+    data_root: DirectoryPath = Field(description="Sources in a spec resolve under this folder only.")
+    output_root: Path = Field(description="Outputs in a spec resolve under this folder only.")
+    api_token: SecretStr | None = Field(
+        None, description="When set, POST and DELETE need 'Authorization: Bearer <token>'.")
+
+    queue: str = "synth"
+    max_poses: int = Field(200_000, ge=1, description="Largest num_poses a spec may ask for.")
+    max_shard_size: int = Field(100_000, ge=1)
+    job_ttl_s: int = Field(7 * 24 * 3600, ge=60, description="How long job records stay in Redis.")
+    recent_jobs: int = Field(100, ge=1, description="How many jobs GET /synthesize lists.")
+
+    chunk_timeout_s: int = Field(3600, ge=1, description="RQ job_timeout of one chunk (one shard).")
+    chunk_retries: int = Field(3, ge=0, description="RQ Retry(max=...) of a failed or abandoned chunk.")
+    heartbeat_s: float = Field(
+        10.0, gt=0, description="A busy worker refreshes its chunk's lease this often; a chunk whose "
+                                "lease is 3 heartbeats old is abandoned and re-enqueued.")
+    maintenance_s: int = Field(30, ge=1, description="How often an idle worker looks for abandoned chunks.")
+    cache_size: int = Field(2, ge=1, description="Source sets whose pool and library a worker keeps loaded.")
+
+    @field_validator("api_token", mode="before")
+    @classmethod
+    def _empty_token_is_none(cls, value: object) -> object:
+        # Compose passes SYNTH_API_TOKEN=${SYNTH_API_TOKEN:-}: empty means "no token", not "the empty token".
+        return None if value == "" else value
+
+    @property
+    def lease_s(self) -> int:
+        """Seconds after the last heartbeat at which a running chunk counts as abandoned."""
+        return max(1, round(3 * self.heartbeat_s))
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process's Settings, read from the environment once."""
+    return Settings()

@@ -1,0 +1,496 @@
+"""Synthesis jobs: submission, the RQ chunk function, job state in Redis.
+
+A job of ``total = num_poses * views_per_pose`` images is split into chunks
+of one shard each, enqueued on the ``synth`` RQ queue. Chunk ``c`` covers the
+image numbers ``[c * shard_size, min((c + 1) * shard_size, total))`` and
+writes ``<output>/shard-{c:05d}.tar`` through ShardWriter (temporary name,
+atomic rename). Samples depend only on (seed, image number), and the tar bytes
+only on the samples, so running a chunk twice rewrites a byte-identical shard.
+
+Job state lives in Redis, next to RQ's own keys:
+
+- ``synth:job:{id}``: a hash (spec, state, counts, timings, failure, manifest);
+- ``synth:job:{id}:done``: the set of finished chunk indices. Progress is
+  counted when a chunk index is first added, in one Lua script, so a chunk
+  that is retried or runs twice never counts twice;
+- ``synth:job:{id}:errors``: the latest chunk errors (JSON, capped);
+- ``synth:jobs``: a sorted set of job ids by creation time;
+- ``synth:output:{resolved output folder}``: which job owns an output folder.
+
+The chunk that brings the done set to ``num_chunks`` finalises the job: it
+writes ``manifest.json`` (spec, counts, every shard once, sorted, with its
+sha256, and the code version) and moves the state to finished. Finalising is
+idempotent, so a re-run of the last chunk does no harm.
+
+Paths in a spec are stored as given (relative); each process resolves them
+under its own SYNTH_DATA_ROOT / SYNTH_OUTPUT_ROOT, so hosts may mount the
+roots at different places.
+"""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import time
+import uuid
+from collections import Counter, OrderedDict
+from collections.abc import Callable
+from functools import lru_cache
+from pathlib import Path
+
+import redis
+from rq import Callback, Queue, Retry, get_current_job
+from rq.exceptions import AbandonedJobError, InvalidJobOperation
+from rq.job import Job
+from rq.job import JobStatus as RqStatus
+
+import shared
+from shared.errors import DataSourceError, InvalidInputError, PoseError
+from shared.paths import resolve_under
+from shared.shards import SHARD_SUFFIX, TMP_MARK, ShardWriter, encode_jpeg, write_manifest
+from services.synth.config import Settings, get_settings
+from services.synth.schemas import ChunkError, JobState, JobStatus, Progress, SynthesisSpec, Timings
+
+log = logging.getLogger(__name__)
+
+JOBS_KEY = "synth:jobs"
+MAX_ERRORS_KEPT = 50
+
+
+class UnknownJobError(PoseError):
+    """No job with this id (never submitted, or expired)."""
+
+
+class JobConflictError(PoseError):
+    """The request conflicts with the state of a job or an output folder."""
+
+
+def job_key(job_id: str) -> str:
+    return f"synth:job:{job_id}"
+
+
+def done_key(job_id: str) -> str:
+    return f"synth:job:{job_id}:done"
+
+
+def errors_key(job_id: str) -> str:
+    return f"synth:job:{job_id}:errors"
+
+
+def output_key(output_folder: str) -> str:
+    return f"synth:output:{output_folder}"
+
+
+def chunk_job_id(job_id: str, chunk: int) -> str:
+    """The RQ job id of one chunk (deterministic, so chunks can be found and dropped)."""
+    return f"synth-{job_id}-{chunk:05d}"
+
+
+def shard_name(chunk: int) -> str:
+    return f"shard-{chunk:05d}{SHARD_SUFFIX}"
+
+
+def chunk_range(chunk: int, shard_size: int, total: int) -> tuple[int, int]:
+    """Image numbers [start, stop) of a chunk."""
+    start = chunk * shard_size
+    return start, min(start + shard_size, total)
+
+
+# --- state transitions (atomic in Redis) -------------------------------------------------------
+
+# KEYS[1] job hash. ARGV: to-state, n, n allowed from-states, then field/value pairs to set.
+# Returns the state after the call (nil when the job does not exist).
+_TRANSITION = """
+local state = redis.call('HGET', KEYS[1], 'state')
+if not state then return nil end
+local n = tonumber(ARGV[2])
+for i = 3, 2 + n do
+  if state == ARGV[i] then
+    redis.call('HSET', KEYS[1], 'state', ARGV[1])
+    for j = 3 + n, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[j], ARGV[j + 1]) end
+    return ARGV[1]
+  end
+end
+return state
+"""
+
+# KEYS[1] job hash, KEYS[2] done set. ARGV: chunk, images, seconds, ttl.
+# Counts a chunk only the first time it is added. Returns the number of done chunks.
+_CHUNK_DONE = """
+if redis.call('EXISTS', KEYS[1]) == 0 then return -1 end
+if redis.call('SADD', KEYS[2], ARGV[1]) == 1 then
+  redis.call('HINCRBY', KEYS[1], 'done_images', ARGV[2])
+  redis.call('HINCRBYFLOAT', KEYS[1], 'chunk_s', ARGV[3])
+end
+redis.call('EXPIRE', KEYS[1], ARGV[4])
+redis.call('EXPIRE', KEYS[2], ARGV[4])
+return redis.call('SCARD', KEYS[2])
+"""
+
+
+def transition(conn: redis.Redis, job_id: str, to: JobState, from_states: tuple[JobState, ...],
+               **fields: str | float) -> JobState | None:
+    """Move a job to ``to`` if its state is one of ``from_states``, setting ``fields`` too.
+
+    Returns the state after the call (unchanged if the move was not allowed),
+    or None when the job does not exist.
+    """
+    args = [to.value, len(from_states), *(s.value for s in from_states)]
+    for k, v in fields.items():
+        args += [k, str(v)]
+    state = conn.eval(_TRANSITION, 1, job_key(job_id), *args)
+    return None if state is None else JobState(state.decode() if isinstance(state, bytes) else state)
+
+
+def record_error(conn: redis.Redis, job_id: str, chunk: int, message: str, attempts_left: int,
+                 ttl_s: int) -> None:
+    """Append a chunk error to the job's status (the latest MAX_ERRORS_KEPT are kept)."""
+    entry = ChunkError(chunk=chunk, message=message, attempts_left=attempts_left, at=time.time())
+    with conn.pipeline() as pipe:
+        pipe.rpush(errors_key(job_id), entry.model_dump_json())
+        pipe.ltrim(errors_key(job_id), -MAX_ERRORS_KEPT, -1)
+        pipe.expire(errors_key(job_id), ttl_s)
+        pipe.execute()
+
+
+# --- paths --------------------------------------------------------------------------------------
+
+def resolve_spec_paths(spec: SynthesisSpec, settings: Settings, check_exists: bool = True
+                       ) -> tuple[list[tuple[str, Path]], list[tuple[str, Path]], Path]:
+    """Resolve a spec's sources under data_root and its output under output_root.
+
+    Returns (mocap sources, image sources, output folder) as (format, path)
+    lists in spec order. Raises PathOutsideRootError for a path that leads
+    out of its root and, with ``check_exists``, DataSourceError for a source
+    that does not exist (the message names the path as the spec gave it).
+    """
+    def resolve(sources) -> list[tuple[str, Path]]:
+        out = []
+        for src in sources:
+            path = resolve_under(settings.data_root, src.path)
+            if check_exists and not path.exists():
+                raise DataSourceError(src.path, f"{src.format} source not found under the data root")
+            out.append((src.format, path))
+        return out
+
+    output = resolve_under(settings.output_root, spec.output, allow_root=False)
+    return resolve(spec.mocap_sources), resolve(spec.image_sources), output
+
+
+# --- submission, status, listing, cancellation ---------------------------------------------------
+
+def check_limits(spec: SynthesisSpec, settings: Settings) -> None:
+    """Refuse specs over the configured maxima (InvalidInputError with the field name)."""
+    if spec.num_poses > settings.max_poses:
+        raise InvalidInputError(f"num_poses {spec.num_poses} is over the maximum of {settings.max_poses} "
+                                "(SYNTH_MAX_POSES)", field="num_poses")
+    if spec.shard_size > settings.max_shard_size:
+        raise InvalidInputError(f"shard_size {spec.shard_size} is over the maximum of "
+                                f"{settings.max_shard_size} (SYNTH_MAX_SHARD_SIZE)", field="shard_size")
+
+
+def submit_job(conn: redis.Redis, settings: Settings, spec: SynthesisSpec) -> str:
+    """Validate a spec against the roots and limits, record the job and enqueue its chunks.
+
+    The job hash, its place in the recent list and every chunk are written in
+    one MULTI/EXEC transaction: either the job is accepted with all its
+    chunks in Redis, or (Redis down) nothing is and redis.ConnectionError
+    propagates. Returns the new job id.
+
+    Raises InvalidInputError (PathOutsideRootError, limits), DataSourceError
+    (missing source) and JobConflictError (output folder not empty or owned
+    by another job).
+    """
+    check_limits(spec, settings)
+    _, _, output = resolve_spec_paths(spec, settings)
+    if output.exists() and (not output.is_dir() or any(output.iterdir())):
+        raise JobConflictError(f"output {spec.output!r} already exists and is not an empty folder; "
+                               "choose another output name", output=spec.output)
+    job_id = uuid.uuid4().hex
+    claim = output_key(str(output))
+    if not conn.set(claim, job_id, nx=True, ex=settings.job_ttl_s):
+        owner = conn.get(claim)
+        raise JobConflictError(f"output {spec.output!r} belongs to job {owner.decode() if owner else '?'}",
+                               output=spec.output)
+    now = time.time()
+    queue = Queue(settings.queue, connection=conn)
+    chunks = [
+        Queue.prepare_data(
+            run_chunk, (job_id, c), job_id=chunk_job_id(job_id, c),
+            description=f"synth {job_id} chunk {c}/{spec.num_chunks}",
+            timeout=settings.chunk_timeout_s,
+            retry=Retry(max=settings.chunk_retries) if settings.chunk_retries else None,
+            on_failure=Callback(on_chunk_failure),
+            result_ttl=settings.job_ttl_s, failure_ttl=settings.job_ttl_s,
+        )
+        for c in range(spec.num_chunks)
+    ]
+    try:
+        with conn.pipeline(transaction=True) as pipe:
+            pipe.hset(job_key(job_id), mapping={
+                "spec": spec.model_dump_json(), "state": JobState.queued.value,
+                "total": spec.total_images, "num_chunks": spec.num_chunks,
+                "done_images": 0, "chunk_s": 0.0, "created_at": now,
+            })
+            pipe.expire(job_key(job_id), settings.job_ttl_s)
+            pipe.zadd(JOBS_KEY, {job_id: now})
+            queue.enqueue_many(chunks, pipeline=pipe)
+            pipe.execute()
+    except Exception:
+        try:
+            conn.delete(claim)
+        except redis.RedisError:
+            pass  # the claim expires with the job TTL
+        raise
+    log.info("job %s: %d images in %d chunks -> %s", job_id, spec.total_images, spec.num_chunks, spec.output)
+    return job_id
+
+
+def _text(v: bytes | None) -> str | None:
+    return None if v is None else v.decode()
+
+
+def _float(v: bytes | None) -> float | None:
+    return None if v in (None, b"") else float(v)
+
+
+def get_status(conn: redis.Redis, job_id: str) -> JobStatus:
+    """The job's state, progress, shards so far, errors and timings (UnknownJobError if absent)."""
+    with conn.pipeline(transaction=True) as pipe:
+        pipe.hgetall(job_key(job_id))
+        pipe.smembers(done_key(job_id))
+        pipe.lrange(errors_key(job_id), 0, -1)
+        h, done, errors = pipe.execute()
+    if not h:
+        raise UnknownJobError(f"no synthesis job {job_id!r}", job_id=job_id)
+    state = JobState(h[b"state"].decode())
+    spec = SynthesisSpec.model_validate_json(h[b"spec"])
+    done_chunks = sorted(int(c) for c in done)
+    started, ended = _float(h.get(b"started_at")), _float(h.get(b"ended_at"))
+    elapsed = None if started is None else (ended or time.time()) - started
+    return JobStatus(
+        job_id=job_id, state=state, spec=spec,
+        progress=Progress(done=int(h[b"done_images"]), total=int(h[b"total"]),
+                          chunks_done=len(done_chunks), chunks_total=int(h[b"num_chunks"])),
+        shards=[shard_name(c) for c in done_chunks],
+        errors=[ChunkError.model_validate_json(e) for e in errors],
+        failure=_text(h.get(b"failure")), manifest=_text(h.get(b"manifest")),
+        timings=Timings(created_at=float(h[b"created_at"]), started_at=started, ended_at=ended,
+                        elapsed_s=elapsed, chunk_s=float(h[b"chunk_s"])),
+    )
+
+
+def list_jobs(conn: redis.Redis, settings: Settings) -> list[JobStatus]:
+    """The most recent jobs, newest first; ids whose records expired are dropped from the list."""
+    conn.zremrangebyscore(JOBS_KEY, 0, time.time() - settings.job_ttl_s)
+    out = []
+    for raw in conn.zrevrange(JOBS_KEY, 0, settings.recent_jobs - 1):
+        try:
+            out.append(get_status(conn, raw.decode()))
+        except UnknownJobError:
+            conn.zrem(JOBS_KEY, raw)
+    return out
+
+
+def cancel_job(conn: redis.Redis, settings: Settings, job_id: str) -> JobStatus:
+    """Cancel a queued or running job: queued chunks are dropped, running ones finish their shard.
+
+    Cancelling a cancelled job is a no-op; a finished or failed job raises
+    JobConflictError, an unknown one UnknownJobError.
+    """
+    state = transition(conn, job_id, JobState.cancelled, (JobState.queued, JobState.running),
+                       ended_at=time.time())
+    if state is None:
+        raise UnknownJobError(f"no synthesis job {job_id!r}", job_id=job_id)
+    if state is not JobState.cancelled:
+        raise JobConflictError(f"job {job_id} is already {state.value}", job_id=job_id, state=state.value)
+    drop_queued_chunks(conn, job_id)
+    return get_status(conn, job_id)
+
+
+def drop_queued_chunks(conn: redis.Redis, job_id: str) -> int:
+    """Cancel the job's chunks that RQ has not started yet. Returns how many were dropped.
+
+    A chunk that starts anyway (a race with a worker) sees the job's terminal
+    state and returns without writing.
+    """
+    num_chunks = int(conn.hget(job_key(job_id), "num_chunks") or 0)
+    ids = [chunk_job_id(job_id, c) for c in range(num_chunks)]
+    dropped = 0
+    for job in Job.fetch_many(ids, connection=conn):
+        if job is not None and job.get_status(refresh=False) in (RqStatus.QUEUED, RqStatus.SCHEDULED,
+                                                                 RqStatus.DEFERRED):
+            try:
+                job.cancel()
+                dropped += 1
+            except InvalidJobOperation:
+                pass
+    return dropped
+
+
+# --- the worker side ------------------------------------------------------------------------------
+
+class InputCache:
+    """Loaded pose libraries and matcher-ready pools, kept across chunks in one worker process.
+
+    Keyed by the resolved (format, path) source lists (and the pool options),
+    least recently used first out. ``loads`` counts actual loads per kind, so
+    a test can check that a second chunk of the same job loaded nothing.
+    The loaders are imported on first use: the API imports this module too,
+    and never needs the synthesis engine (or its numba kernels).
+    """
+
+    def __init__(self, maxsize: int = 2) -> None:
+        self.maxsize = maxsize
+        self._items: OrderedDict[tuple, object] = OrderedDict()
+        self.loads: Counter[str] = Counter()
+
+    def get(self, kind: str, key: tuple, load: Callable[[], object]) -> object:
+        full_key = (kind, *key)
+        if full_key in self._items:
+            self._items.move_to_end(full_key)
+            return self._items[full_key]
+        t0 = time.perf_counter()
+        value = load()
+        self.loads[kind] += 1
+        log.info("loaded %s %s: %d entries in %.2f s", kind, key, len(value), time.perf_counter() - t0)
+        self._items[full_key] = value
+        while len(self._items) > 2 * self.maxsize:  # a library and a pool per source set
+            self._items.popitem(last=False)
+        return value
+
+    def library(self, sources: list[tuple[str, Path]]):
+        from shared.mocap import build_library
+        return self.get("library", tuple((f, str(p)) for f, p in sources), lambda: build_library(sources))
+
+    def index(self, sources: list[tuple[str, Path]], mirror: bool, max_images: int | None):
+        from shared.matching import build_index
+        from shared.sources import load_pool
+
+        def load():
+            return build_index(load_pool(sources, mirror=mirror, max_images=max_images))
+        return self.get("index", (tuple((f, str(p)) for f, p in sources), mirror, max_images), load)
+
+    def clear(self) -> None:
+        self._items.clear()
+        self.loads.clear()
+
+
+# One per process: SynthWorker runs chunks in the worker process itself, so
+# this outlives a chunk. The worker sets maxsize from SYNTH_CACHE_SIZE.
+INPUTS = InputCache()
+
+
+def _connection(settings: Settings) -> redis.Redis:
+    job = get_current_job()
+    return job.connection if job is not None else redis.Redis.from_url(settings.redis_url)
+
+
+def run_chunk(job_id: str, chunk: int) -> dict:
+    """RQ job: synthesise chunk ``chunk`` of job ``job_id`` into its shard.
+
+    Returns {"shard", "images", "seconds"} or {"skipped": state} when the job
+    is already cancelled, failed or gone. Raises DataSourceError when a source
+    is missing or unreadable (the failure callback fails the job).
+    """
+    from shared.synthesis import iter_samples, sample_key  # worker-only, see InputCache
+
+    settings = get_settings()
+    conn = _connection(settings)
+    t0 = time.time()
+    state = transition(conn, job_id, JobState.running, (JobState.queued,), started_at=t0)
+    if state is not JobState.running:
+        log.info("job %s chunk %d skipped: job is %s", job_id, chunk, state and state.value)
+        return {"skipped": state.value if state else "missing"}
+    h = conn.hmget(job_key(job_id), "spec", "total", "num_chunks")
+    spec = SynthesisSpec.model_validate_json(h[0])
+    total, num_chunks = int(h[1]), int(h[2])
+    mocap, images, output = resolve_spec_paths(spec, settings)
+    library = INPUTS.library(mocap)
+    index = INPUTS.index(images, spec.mirror, spec.max_images)
+
+    start, stop = chunk_range(chunk, spec.shard_size, total)
+    path = output / shard_name(chunk)
+    with ShardWriter(path) as writer:
+        for n, sample in iter_samples(library, index, spec.seed, spec.num_poses, spec.views_per_pose,
+                                      start, stop):
+            writer.write(sample_key(n), encode_jpeg(sample.image), sample.label())
+    if writer.count != stop - start:
+        path.unlink(missing_ok=True)
+        raise RuntimeError(f"chunk {chunk}: synthesis gave {writer.count} samples, expected {stop - start}")
+    seconds = time.time() - t0
+    done = conn.eval(_CHUNK_DONE, 2, job_key(job_id), done_key(job_id), chunk, writer.count, seconds,
+                     settings.job_ttl_s)
+    if done == num_chunks:
+        finalise_job(conn, job_id, settings, inputs={"library_poses": len(library), "pool_entries": len(index.pool)})
+    return {"shard": path.name, "images": writer.count, "seconds": round(seconds, 3)}
+
+
+def finalise_job(conn: redis.Redis, job_id: str, settings: Settings, inputs: dict | None = None) -> dict | None:
+    """Write manifest.json and mark the job finished (idempotent; no-op unless the job is running).
+
+    Returns the manifest written, or None when the job is not running.
+    """
+    h = conn.hmget(job_key(job_id), "spec", "state", "total", "num_chunks")
+    if h[1] is None or h[1].decode() != JobState.running.value:
+        return None
+    spec = SynthesisSpec.model_validate_json(h[0])
+    total, num_chunks = int(h[2]), int(h[3])
+    _, _, output = resolve_spec_paths(spec, settings, check_exists=False)
+    shards = [output / shard_name(c) for c in range(num_chunks)]
+    missing = [s.name for s in shards if not s.is_file()]
+    if missing:
+        raise DataSourceError(spec.output, f"finished chunks but shards missing: {missing[:5]}")
+    # Leftovers of chunks whose worker died mid-shard: never visible as shards, but clutter.
+    for tmp in output.glob(f"shard-*{SHARD_SUFFIX}{TMP_MARK}*"):
+        tmp.unlink(missing_ok=True)
+    counts = {"images": total, "shards": num_chunks, "num_poses": spec.num_poses,
+              "views_per_pose": spec.views_per_pose, **(inputs or {})}
+    manifest = write_manifest(output, spec.model_dump(mode="json"), counts, shards, code_version())
+    manifest_path = f"{spec.output}/manifest.json"
+    transition(conn, job_id, JobState.finished, (JobState.running,), ended_at=time.time(),
+               manifest=manifest_path)
+    log.info("job %s finished: %d images in %d shards", job_id, total, num_chunks)
+    return manifest
+
+
+# Errors that a retry cannot fix: the same files give the same answer.
+PERMANENT_ERRORS = (DataSourceError, InvalidInputError)
+
+
+def on_chunk_failure(job: Job, connection: redis.Redis, exc_type, exc_value, tb) -> None:
+    """RQ failure callback of a chunk (an exception, a timeout, or an abandoned run).
+
+    Records the error in the job status. A permanent error (missing or bad
+    source) fails the job at once; any other error fails it when the chunk
+    has no retries left. A failed job's queued chunks are dropped.
+    """
+    job_id, chunk = job.args
+    try:
+        if isinstance(exc_value, PERMANENT_ERRORS):
+            # RQ reads retries_left after this callback: 0 means no retry of a doomed chunk.
+            job.retries_left = 0
+        attempts_left = job.retries_left or 0
+        if isinstance(exc_value, AbandonedJobError):
+            message = "worker died while running the chunk (abandoned)"
+        else:
+            message = f"{exc_type.__name__}: {exc_value}"
+        record_error(connection, job_id, chunk, message, attempts_left, get_settings().job_ttl_s)
+        if attempts_left == 0:
+            state = transition(connection, job_id, JobState.failed, (JobState.queued, JobState.running),
+                               ended_at=time.time(), failure=f"chunk {chunk}: {message}")
+            if state is JobState.failed:
+                drop_queued_chunks(connection, job_id)
+    except redis.RedisError:
+        log.exception("job %s chunk %d: could not record failure", job_id, chunk)
+
+
+@lru_cache(maxsize=1)
+def code_version() -> str:
+    """``shared.__version__``, plus ``+g<commit>`` when the code runs from a git checkout."""
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True,
+                                cwd=Path(shared.__file__).resolve().parents[1], timeout=5, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    return f"{shared.__version__}+g{commit}" if commit else shared.__version__

@@ -1,0 +1,187 @@
+"""``python -m services.synth.worker``: one RQ worker on the ``synth`` queue.
+
+The worker runs chunks in its own process (a SimpleWorker, no fork per job),
+so the pose library and the matcher-ready 2D pool that a chunk loads stay in
+``jobs.INPUTS`` and later chunks of the same source set reuse them; loading
+and indexing the pool is the slow part, and it happens once per worker and
+source set, not once per chunk.
+
+Running in-process loses the forking worker's supervision, so two things are
+added back:
+
+- a heartbeat thread refreshes the chunk's lease in RQ's StartedJobRegistry
+  every ``SYNTH_HEARTBEAT_S`` seconds while the chunk runs; the lease is three
+  heartbeats long. A worker that dies (SIGKILL, lost host) stops refreshing,
+  and its chunk counts as abandoned soon after, instead of after RQ's
+  default of the job timeout plus a minute;
+- the periodic maintenance, which every worker runs (one at a time, under
+  RQ's lock), first expires at once the leases held by workers that are known
+  to be dead (their RQ worker record is gone, or they ran on this host under
+  a pid that no longer exists), then lets RQ's own StartedJobRegistry cleanup
+  retry each abandoned chunk (``Retry(max=SYNTH_CHUNK_RETRIES)``) or fail it.
+  A new worker runs the maintenance when it starts, so restarting a killed
+  worker recovers its chunk immediately.
+
+A chunk that raises is recorded in the job status by the failure callback
+and retried by RQ; the worker itself carries on with the next chunk.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import socket
+import threading
+import time
+
+import redis
+from rq import Queue, SimpleWorker
+from rq.executions import Execution
+from rq.job import Job
+from rq.registry import StartedJobRegistry
+
+from services.synth import jobs
+from services.synth.config import Settings, get_settings
+
+log = logging.getLogger(__name__)
+
+
+class SynthWorker(SimpleWorker):
+    """A SimpleWorker with a lease heartbeat and recovery of dead workers' chunks.
+
+    heartbeat_s: seconds between lease refreshes while a chunk runs.
+    lease_s: how long a lease lasts without a refresh.
+    """
+
+    def __init__(self, *args, heartbeat_s: float, lease_s: int, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.heartbeat_s = heartbeat_s
+        self.lease_s = lease_s
+
+    def get_heartbeat_ttl(self, job: Job, working_time: float = 0.0) -> int:
+        # The lease of a running chunk; the heartbeat thread keeps it fresh.
+        return self.lease_s
+
+    def execute_job(self, job: Job, queue: Queue) -> None:
+        stop = threading.Event()
+        beat = threading.Thread(target=self._beat_while_running, args=(job, stop),
+                                name="synth-lease", daemon=True)
+        beat.start()
+        try:
+            super().execute_job(job, queue)
+        finally:
+            stop.set()
+            beat.join()
+
+    def _beat_while_running(self, job: Job, stop: threading.Event) -> None:
+        while not stop.wait(self.heartbeat_s):
+            execution = next(iter(list(self.executions.values())), None)
+            if execution is None:
+                continue
+            try:
+                self.maintain_heartbeats(job, execution)
+            except redis.RedisError as e:
+                log.warning("worker %s: lease heartbeat failed: %s", self.name, e)
+
+    def subscribe(self) -> None:
+        # As rq's, but the command thread wakes every second instead of every
+        # 60: a worker that stops right after starting (burst mode on an empty
+        # queue) otherwise waits up to a minute to close the channel.
+        self.pubsub = self.connection.pubsub()
+        self.pubsub.subscribe(**{self.pubsub_channel_name: self.handle_payload})
+        self.pubsub_thread = self.pubsub.run_in_thread(sleep_time=1, daemon=True,
+                                                       exception_handler=self._pubsub_exception_handler)
+
+    def run_maintenance_tasks(self) -> None:
+        for queue in self.queues:
+            try:
+                n = expire_dead_leases(queue, self.hostname)
+                if n:
+                    log.warning("worker %s: %d chunk(s) of dead workers are re-enqueued", self.name, n)
+                    StartedJobRegistry(queue=queue).cleanup(exception_handlers=self._exc_handlers)
+            except redis.RedisError as e:
+                log.warning("worker %s: dead-lease check failed: %s", self.name, e)
+        super().run_maintenance_tasks()
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def expire_dead_leases(queue: Queue, hostname: str | None = None) -> int:
+    """Expire now the StartedJobRegistry entries of workers known to be dead.
+
+    A worker is known dead when its RQ worker hash is gone, or when it ran on
+    ``hostname`` (this host) and its pid no longer exists. Entries of live or
+    unknown workers are left to their lease. Returns how many were expired;
+    RQ's ``StartedJobRegistry.cleanup`` then retries or fails those chunks.
+    """
+    conn = queue.connection
+    registry = StartedJobRegistry(queue=queue)
+    hostname = hostname or socket.gethostname()
+    expired = 0
+    for job_id, execution_id in registry.get_job_and_execution_ids(cleanup=False):
+        try:
+            execution = Execution.fetch(execution_id, job_id, connection=conn)
+        except ValueError:
+            continue  # its hash expired with the lease: the regular cleanup handles it
+        host, pid = conn.hmget(SimpleWorker.redis_worker_namespace_prefix + execution.worker_name,
+                               "hostname", "pid")
+        dead = host is None or (host.decode() == hostname and pid is not None and not _pid_alive(int(pid)))
+        if dead:
+            conn.zadd(registry.key, {execution.composite_key: 0}, xx=True)
+            expired += 1
+    return expired
+
+
+def build_worker(settings: Settings, connection: redis.Redis, name: str | None = None) -> SynthWorker:
+    """A SynthWorker on ``settings.queue`` with the lease and maintenance timings of ``settings``."""
+    jobs.INPUTS.maxsize = settings.cache_size
+    return SynthWorker(
+        [settings.queue], connection=connection, name=name,
+        heartbeat_s=settings.heartbeat_s, lease_s=settings.lease_s,
+        job_monitoring_interval=max(1, round(settings.heartbeat_s)),
+        maintenance_interval=settings.maintenance_s,
+        # An idle worker wakes from its blocking dequeue every worker_ttl - 15 s
+        # and runs the maintenance when it is due.
+        worker_ttl=settings.maintenance_s + 15,
+    )
+
+
+def wait_for_redis(connection: redis.Redis, timeout_s: float = 30.0) -> None:
+    """Block until Redis answers PING (raises redis.ConnectionError after timeout_s)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            connection.ping()
+            return
+        except redis.ConnectionError:
+            if time.monotonic() > deadline:
+                raise
+            log.warning("waiting for Redis ...")
+            time.sleep(1.0)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m services.synth.worker", description=__doc__.split("\n")[0])
+    parser.add_argument("--burst", action="store_true", help="quit when the queue is empty")
+    parser.add_argument("--name", help="worker name (default: random)")
+    parser.add_argument("--log-level", default="INFO")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    settings = get_settings()
+    settings.output_root.mkdir(parents=True, exist_ok=True)
+    connection = redis.Redis.from_url(settings.redis_url)
+    wait_for_redis(connection)
+    build_worker(settings, connection, args.name).work(burst=args.burst, logging_level=args.log_level)
+
+
+if __name__ == "__main__":
+    main()
