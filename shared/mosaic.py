@@ -1,0 +1,245 @@
+"""MoCap-guided mosaic (paper section 2.1): aligned images, probability maps,
+index map.
+
+For each joint j the matcher gives a pool entry and a similarity T_j into the
+220x220 frame. This module
+
+1. warps the entry's image into the frame (``warp_entry``; a mirrored entry
+   is warped from its stored image with the mirror folded into the affine,
+   never flipped in memory) and marks which pixels the source image covers
+   (``coverage_mask``);
+2. builds the probability maps p_j[u, v] (``probability_maps``): the Delaunay
+   triangulation of the aligned joints q'_k of that match, vertex values
+   ``exp(-d_E(p_k, q'_k)^2 / SIGMA_PX^2)`` (``map_vertices``), barycentric
+   interpolation inside the triangles, and outside their hull the value of the
+   nearest hull point (constant along the outward normal). The body's flesh
+   sticks out of the joints' hull (arms, head, feet), so a map must carry its
+   hull-edge value across the edge; far out, the background next to a part
+   comes from the image that matched that part best, and the blending's wide
+   windows there (blending.py) soften the resulting seams;
+3. takes ``index[u, v] = argmax_j p_j[u, v]`` among the images that cover the
+   pixel (``index_map``) and copies pixels by it (``compose_mosaic``).
+
+Choices where the paper is silent:
+- SIGMA_PX = 15 px of the 220 frame. The best matches' visible joints land a
+  median 10 px from the query's (LSPET pool, H3.6M + CMU queries), which gives
+  them exp(-(10/15)^2) = 0.64; a joint 30 px off (a thigh's length is ~40 px)
+  gets 0.02, so the maps separate good local matches from poor ones.
+- A joint occluded in the matched entry has no aligned position: its vertex is
+  put at the query joint p_k with value 0, since that image cannot show joint
+  k where the synthetic pose needs it.
+- Pixels where the warped image falls outside its source are not eligible
+  (the warp replicates border pixels there, which is no real content); where
+  no image covers a pixel, the plain argmax decides.
+- Maps may be evaluated on a grid of ``step`` px and bilinearly upsampled:
+  they are piecewise linear, so this only rounds them near triangle edges
+  and hull corners (synthesis uses step 4; tests bound the difference).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from scipy.spatial import Delaunay, QhullError
+
+from shared.camera import CROP_SIZE, apply_affine
+from shared.errors import InvalidInputError
+
+SIGMA_PX = 15.0
+#: Sub-pixel bits used to rasterise triangles (cv2.fillConvexPoly ``shift``).
+_SHIFT_BITS = 4
+
+
+def mirror_affine(width: int) -> np.ndarray:
+    """(2, 3) affine from a stored image's px to its mirror's: x -> width - 1 - x.
+
+    Matches ``sources.mirror_pose`` (pixel centres onto pixel centres of
+    ``image[:, ::-1]``).
+    """
+    return np.array([[-1.0, 0.0, width - 1.0], [0.0, 1.0, 0.0]])
+
+
+def compose_affines(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
+    """(2, 3) affine of ``outer(inner(x))`` for two (2, 3) affines."""
+    return np.hstack([outer[:, :2] @ inner[:, :2], outer[:, :2] @ inner[:, 2:] + outer[:, 2:]])
+
+
+def source_affine(transform: np.ndarray, width: int, mirrored: bool) -> np.ndarray:
+    """The (2, 3) affine from the *stored* image px into the frame.
+
+    transform: (2, 3) from the entry's own (possibly mirrored) frame, as
+    ``matching.search`` returns; width: the stored image's width px.
+    """
+    return compose_affines(transform, mirror_affine(width)) if mirrored else np.asarray(transform, np.float64)
+
+
+def warp_entry(image: np.ndarray, affine: np.ndarray, size: int = CROP_SIZE,
+               box: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """Warp a stored (H, W, 3) uint8 image into the size x size frame.
+
+    affine: (2, 3) from ``source_affine``. Bilinear; border pixels are
+    replicated (see ``coverage_mask`` for where the content is real).
+    box: (x0, y0, x1, y1) to warp only the frame pixels [y0:y1, x0:x1];
+    returns that (y1 - y0, x1 - x0, 3) part, equal to the same slice of the
+    whole warp. Default: the whole (size, size, 3) frame.
+    """
+    x0, y0, x1, y1 = box if box is not None else (0, 0, size, size)
+    shifted = np.asarray(affine, np.float64) - np.array([[0.0, 0.0, x0], [0.0, 0.0, y0]])
+    return cv2.warpAffine(image, shifted, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REPLICATE)
+
+
+def coverage_mask(image_shape: tuple[int, ...], affine: np.ndarray, size: int = CROP_SIZE) -> np.ndarray:
+    """(size, size) bool: frame pixels whose source point lies in the image.
+
+    image_shape: (H, W, ...) of the stored image; affine: (2, 3) as for
+    ``warp_entry``. The covered region is the parallelogram image of the
+    source rectangle [0, W-1] x [0, H-1].
+    """
+    h, w = image_shape[:2]
+    corners = apply_affine(np.array([[0.0, 0.0], [w - 1.0, 0.0], [w - 1.0, h - 1.0], [0.0, h - 1.0]]), affine)
+    mask = np.zeros((size, size), np.uint8)
+    cv2.fillConvexPoly(mask, np.round(corners * (1 << _SHIFT_BITS)).astype(np.int32), 1, cv2.LINE_8, _SHIFT_BITS)
+    return mask.astype(bool)
+
+
+def map_vertices(p: np.ndarray, aligned: np.ndarray, visible: np.ndarray,
+                 sigma: float = SIGMA_PX) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices and vertex values of one match's probability map.
+
+    p: (14, 2) px query pose; aligned: (14, 2) px, the match's joints under
+    its similarity (q'); visible: (14,) bool, the match's visibility.
+    Returns (vertices (14, 2) px, values (14,) float64): q'_k with
+    exp(-d_E(p_k, q'_k)^2 / sigma^2) for visible k, p_k with 0 for occluded k.
+    """
+    visible = np.asarray(visible, bool)
+    d2 = np.sum((np.asarray(p, np.float64) - aligned) ** 2, axis=-1)
+    vertices = np.where(visible[:, None], aligned, p)
+    values = np.where(visible, np.exp(-d2 / sigma ** 2), 0.0)
+    return vertices, values
+
+
+def _triangle_planes(points: np.ndarray, simplices: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """(T, 3) coefficients (a, b, c) with value = a*x + b*y + c on each triangle:
+    the plane through its three (x, y, value) vertices, which is exactly
+    barycentric interpolation.
+
+    points: (m, 2); simplices: (T, 3) vertex indices; values: (m,). Closed
+    form (Cramer's rule) rather than Delaunay.transform, whose LAPACK calls
+    wake OpenBLAS's thread pool for every map. A degenerate triangle (zero
+    area) gets the mean of its vertex values.
+    """
+    p = points[simplices]  # (T, 3, 2)
+    v = values[simplices]  # (T, 3)
+    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    d1, d2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+    det = e1[:, 0] * e2[:, 1] - e2[:, 0] * e1[:, 1]
+    ok = np.abs(det) > 1e-9
+    safe = np.where(ok, det, 1.0)
+    a = np.where(ok, (d1 * e2[:, 1] - d2 * e1[:, 1]) / safe, 0.0)
+    b = np.where(ok, (e1[:, 0] * d2 - e2[:, 0] * d1) / safe, 0.0)
+    c = np.where(ok, v[:, 0] - a * p[:, 0, 0] - b * p[:, 0, 1], v.mean(axis=1))
+    return np.column_stack([a, b, c])
+
+
+def _rasterise_pieces(points: np.ndarray, values: np.ndarray, labels: np.ndarray,
+                      first_label: int) -> np.ndarray:
+    """Draw one map's hull pieces into ``labels`` (g, g) int32, in grid px.
+
+    Pieces are the Delaunay triangles of ``points`` (m, 2), labelled
+    first_label, first_label + 1, ...; when the points span no triangle, each
+    in-grid point is a one-pixel piece. Returns the pieces' (P, 3) planes.
+    """
+    try:
+        tri = Delaunay(points)
+    except (QhullError, ValueError):
+        tri = None
+    if tri is not None and len(tri.simplices):
+        fixed = np.round(points * (1 << _SHIFT_BITS)).astype(np.int32)
+        for t, simplex in enumerate(tri.simplices):
+            cv2.fillConvexPoly(labels, fixed[simplex], first_label + t, cv2.LINE_8, _SHIFT_BITS)
+        return _triangle_planes(points, tri.simplices, values)
+    g = labels.shape[0]
+    for k in np.flatnonzero(np.all((points >= -0.5) & (points < g - 0.5), axis=1)):
+        u, v = np.round(points[k]).astype(int)
+        labels[v, u] = first_label + k
+    return np.column_stack([np.zeros((len(values), 2)), values])
+
+
+def probability_maps(vertices: np.ndarray, values: np.ndarray, size: int = CROP_SIZE, step: int = 1) -> np.ndarray:
+    """Probability maps of n matches: barycentric interpolation of the vertex
+    values over each match's Delaunay triangles, extended outside the hull by
+    the value of the nearest hull point.
+
+    vertices: (n, m, 2) px in the size x size frame (may lie outside it);
+    values: (n, m). step: evaluate at the centres of step x step blocks and
+    upsample bilinearly (1 = every pixel; size must be a multiple of step).
+    Returns (n, size, size) float32.
+    When a match's vertices span no triangle (collinear), its value is that of
+    the nearest vertex inside the frame, or the largest vertex value if none
+    is inside.
+    """
+    vertices = np.asarray(vertices, np.float64)
+    values = np.asarray(values, np.float64)
+    n = len(values)
+    if size % step:
+        raise InvalidInputError(f"map size {size} is not a multiple of step {step}")
+    grid = size // step
+    # Grid px: sample (a, b) sits at the centre of a step x step block, frame
+    # px step * (a, b) + (step - 1) / 2, which is where cv2.resize puts it.
+    points = (vertices - (step - 1) / 2.0) / step
+    labels = np.zeros((n, grid, grid), np.int32)
+    planes = [np.zeros((1, 3))]  # label 0: not drawn
+    for j in range(n):
+        planes.append(_rasterise_pieces(points[j], values[j], labels[j], sum(len(p) for p in planes)))
+    table = np.vstack(planes).astype(np.float32)
+    # Planes are in grid px, like the points they were fitted to.
+    ys, xs = np.mgrid[0:grid, 0:grid].astype(np.float32)
+    out = np.take(table[:, 0], labels) * xs + np.take(table[:, 1], labels) * ys + np.take(table[:, 2], labels)
+    outside = labels == 0
+    for j in range(n):
+        if not outside[j].any():
+            continue
+        inside_values = out[j][~outside[j]]
+        if inside_values.size == 0:
+            out[j] = values[j].max()
+            continue
+        # Nearest drawn pixel of every other pixel; DIST_LABEL_PIXEL numbers
+        # the zero pixels 1, 2, ... in scan order.
+        _, nearest = cv2.distanceTransformWithLabels(outside[j].astype(np.uint8), cv2.DIST_L2, 5,
+                                                     labelType=cv2.DIST_LABEL_PIXEL)
+        out[j][outside[j]] = inside_values[nearest[outside[j]] - 1]
+    # Rasterised edge pixels may sit a fraction of a pixel outside their triangle.
+    np.clip(out, min(0.0, values.min()), max(1.0, values.max()), out=out)
+    if step > 1:
+        out = np.stack([cv2.resize(m, (size, size), interpolation=cv2.INTER_LINEAR) for m in out])
+    return out
+
+
+def index_map(maps: np.ndarray, covered: np.ndarray) -> np.ndarray:
+    """index[u, v] = argmax_j of maps[j, u, v] among the covering images.
+
+    maps: (n, H, W) float in [0, 1]; covered: (n, H, W) bool. Where no image
+    covers a pixel, the argmax over all. Ties pick the lowest j. Returns
+    (H, W) int64.
+    """
+    # Adding 2 to covered maps ranks every covering image above every other.
+    score = maps + np.float32(2.0) * covered
+    best = score.max(axis=0)
+    index = np.zeros(best.shape, np.int64)
+    for j in range(len(score) - 1, -1, -1):  # descending: the lowest maximal j is written last
+        index[score[j] == best] = j
+    return index
+
+
+def compose_mosaic(images: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """M[u, v] = images[index[u, v], u, v] (paper Eq. 5).
+
+    images: (n, H, W, C); index: (H, W) int in [0, n). Returns (H, W, C).
+    """
+    return np.take_along_axis(images, index[None, :, :, None], axis=0)[0]
+
+
+def align_pose(pose: np.ndarray, transform: np.ndarray) -> np.ndarray:
+    """(14, 2) px of a pool pose under a (2, 3) similarity."""
+    return apply_affine(np.asarray(pose, np.float64), transform)
