@@ -18,7 +18,9 @@ write through ``ShardWriter``), so a local run can stand in for a job.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import multiprocessing
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -28,12 +30,12 @@ import numpy as np
 from tqdm import tqdm
 
 from services.synth.jobs import chunk_range, code_version, shard_name
-from shared.errors import PoseError
+from shared.errors import DataSourceError, InvalidInputError, PoseError
 from shared.matching import PoolIndex, build_index
 from shared.mocap import build_library
 from shared.render import contact_sheet, tile_images
-from shared.shards import ShardWriter, encode_jpeg, write_manifest
-from shared.sources import load_pool
+from shared.shards import ShardWriter, decode_jpeg, encode_jpeg, iter_shard, write_json_atomic, write_manifest
+from shared.sources import base_id, load_pool
 from shared.synthesis import compose_image, iter_samples, sample_key
 
 log = logging.getLogger("services.synth.local")
@@ -64,7 +66,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--shard-size", type=int, default=1000)
     parser.add_argument("--max-images", type=int, default=None, help="cap on the 2D images in the pool")
     parser.add_argument("--no-mirror", action="store_true", help="do not add mirrored pool entries")
-    parser.add_argument("--out", type=Path, required=True, help="output folder (shards, manifest.json)")
+    parser.add_argument("--exclude-ids", type=Path, default=None,
+                        help="JSON list of 2D image ids (or {\"ids\": [...]}) kept out of the pool, e.g. a "
+                             "validation set")
+    parser.add_argument("--workers", type=int, default=1, help="processes sharing the chunks (forked)")
+    parser.add_argument("--out", type=Path, required=True,
+                        help="output folder (shards, manifest.json); rerunning the same command resumes")
     parser.add_argument("--contact-sheet", type=Path, default=None,
                         help="PNG of 16 samples with their skeletons (default: OUT/contact_sheet.png)")
     parser.add_argument("--mosaic-sheet", type=Path, default=None,
@@ -78,48 +85,118 @@ def sheet_numbers(total: int, count: int = SHEET_SAMPLES) -> set[int]:
     return {k * total // count for k in range(count)} if total >= count else set(range(total))
 
 
-def run(args: argparse.Namespace) -> dict:
-    """Synthesise the job described by parsed arguments; returns the manifest."""
-    library = build_library(args.mocap)
-    index = build_index(load_pool(args.images, mirror=not args.no_mirror, max_images=args.max_images))
-    log.info("library: %d poses; pool: %d entries", len(library), len(index.pool))
-    total = args.num_poses * args.views_per_pose
-    num_chunks = -(-total // args.shard_size)
-    on_sheet, sheet = sheet_numbers(total), []
-    shards = []
-    with tqdm(total=total, unit="img", desc="synthesis") as progress:
-        for chunk in range(num_chunks):
+def job_spec(args: argparse.Namespace) -> dict:
+    """The job's spec as stored in spec.json and the manifest."""
+    return {"mocap_sources": [{"format": f, "path": str(p)} for f, p in args.mocap],
+            "image_sources": [{"format": f, "path": str(p)} for f, p in args.images],
+            "num_poses": args.num_poses, "views_per_pose": args.views_per_pose, "seed": args.seed,
+            "shard_size": args.shard_size, "max_images": args.max_images, "mirror": not args.no_mirror,
+            "exclude_ids": str(args.exclude_ids) if args.exclude_ids else None}
+
+
+def read_ids(path: Path) -> set[str]:
+    """Ids from a JSON file holding a list of ids or ``{"ids": [...]}``."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise DataSourceError(str(path), f"cannot read an id list: {exc}") from exc
+    ids = data["ids"] if isinstance(data, dict) and "ids" in data else data
+    if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
+        raise DataSourceError(str(path), "expected a JSON list of ids or {\"ids\": [...]}")
+    return set(ids)
+
+
+def claim_output(out: Path, spec: dict) -> None:
+    """Record the spec in OUT/spec.json; refuse to mix two different jobs in one folder.
+
+    Shards are deterministic given the spec, so a folder holding the shards of
+    the same spec can be resumed: complete shards are kept, not rewritten.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "spec.json"
+    if path.exists():
+        if json.loads(path.read_text()) != spec:
+            raise InvalidInputError(f"{out} holds the shards of another spec ({path}); use a new --out")
+    else:
+        write_json_atomic(path, spec)
+
+
+def synthesize_chunks(library, index: PoolIndex, args: argparse.Namespace, chunks: list[int], total: int,
+                      position: int = 0) -> None:
+    """Write the shards of the given chunks (each atomically, one after the other)."""
+    images = sum(stop - start for start, stop in (chunk_range(c, args.shard_size, total) for c in chunks))
+    with tqdm(total=images, unit="img", desc=f"synthesis[{position}]", position=position) as progress:
+        for chunk in chunks:
             start, stop = chunk_range(chunk, args.shard_size, total)
-            path = args.out / shard_name(chunk)
-            with ShardWriter(path) as writer:
+            with ShardWriter(args.out / shard_name(chunk)) as writer:
                 for n, sample in iter_samples(library, index, args.seed, args.num_poses, args.views_per_pose,
                                               start, stop):
                     writer.write(sample_key(n), encode_jpeg(sample.image), sample.label())
-                    if n in on_sheet:
-                        sheet.append((sample.image, sample.pose_2d))
                     progress.update(1)
-            shards.append(path)
-    spec = {"mocap_sources": [{"format": f, "path": str(p)} for f, p in args.mocap],
-            "image_sources": [{"format": f, "path": str(p)} for f, p in args.images],
-            "num_poses": args.num_poses, "views_per_pose": args.views_per_pose, "seed": args.seed,
-            "shard_size": args.shard_size, "max_images": args.max_images, "mirror": not args.no_mirror}
+
+
+def run_workers(library, index: PoolIndex, args: argparse.Namespace, todo: list[int], total: int) -> None:
+    """Share the chunks among --workers forked processes (the pool is shared copy-on-write)."""
+    workers = max(1, min(args.workers, len(todo)))
+    if workers == 1:
+        synthesize_chunks(library, index, args, todo, total)
+        return
+    ctx = multiprocessing.get_context("fork")
+    procs = [ctx.Process(target=synthesize_chunks, args=(library, index, args, todo[w::workers], total, w))
+             for w in range(workers)]
+    for proc in procs:
+        proc.start()
+    for proc in procs:
+        proc.join()
+    failed = [p.exitcode for p in procs if p.exitcode != 0]
+    if failed:
+        raise RuntimeError(f"{len(failed)} synthesis worker(s) failed (exit codes {failed}); rerun to resume")
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Synthesise the job described by parsed arguments; returns the manifest.
+
+    Complete shards already in OUT (from an interrupted run of the same spec)
+    are kept, so running the same command again resumes the job.
+    """
+    spec = job_spec(args)
+    claim_output(args.out, spec)
+    exclude = read_ids(args.exclude_ids) if args.exclude_ids else None
+    library = build_library(args.mocap)
+    pool = load_pool(args.images, mirror=not args.no_mirror, max_images=args.max_images, exclude_ids=exclude)
+    leaked = (exclude or set()) & {base_id(i) for i in pool.ids}
+    if leaked:  # the validation set must provably stay out of the pool
+        raise InvalidInputError(f"{len(leaked)} excluded ids are in the pool, e.g. {sorted(leaked)[:3]}")
+    index = build_index(pool)
+    log.info("library: %d poses; pool: %d entries", len(library), len(index.pool))
+    total = args.num_poses * args.views_per_pose
+    num_chunks = -(-total // args.shard_size)
+    shards = [args.out / shard_name(c) for c in range(num_chunks)]
+    todo = [c for c in range(num_chunks) if not shards[c].exists()]
+    if len(todo) < num_chunks:
+        log.info("resuming: %d of %d shards are complete already", num_chunks - len(todo), num_chunks)
+    run_workers(library, index, args, todo, total)
     counts = {"images": total, "shards": num_chunks, "num_poses": args.num_poses,
-              "views_per_pose": args.views_per_pose, "library_poses": len(library), "pool_entries": len(index.pool)}
+              "views_per_pose": args.views_per_pose, "library_poses": len(library), "pool_entries": len(index.pool),
+              "library_stats": library.stats, "pool_stats": pool.stats}
     manifest = write_manifest(args.out, spec, counts, shards, code_version())
-    sheet_path = args.contact_sheet or args.out / "contact_sheet.png"
-    images, poses = zip(*sheet)
-    write_png(sheet_path, contact_sheet(list(images), [np.asarray(p) for p in poses]))
-    if args.mosaic_sheet is not None:
-        write_mosaic_sheet(args.mosaic_sheet, index, poses[:MOSAIC_SHEET_SAMPLES])
-    log.info("wrote %d images in %d shards to %s; contact sheet %s", total, num_chunks, args.out, sheet_path)
+    write_sheets(args, index, shards, total)
+    log.info("wrote %d images in %d shards to %s", total, num_chunks, args.out)
     return manifest
 
 
-def write_png(path: Path, image: np.ndarray) -> None:
-    """Write a BGR image as a maximally compressed PNG, creating the folder."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), image, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
-        raise OSError(f"cannot write {path}")
+def write_sheets(args: argparse.Namespace, index: PoolIndex, shards: list[Path], total: int) -> None:
+    """The contact sheet (and optionally the mosaic sheet) from samples read back from the shards."""
+    keys = {sample_key(n) for n in sheet_numbers(total)}
+    sheet = [(decode_jpeg(jpeg), np.array(label["pose_2d"])) for shard in shards
+             for key, jpeg, label in iter_shard(shard) if key in keys]
+    sheet_path = args.contact_sheet or args.out / "contact_sheet.png"
+    sheet_path.parent.mkdir(parents=True, exist_ok=True)
+    images, poses = zip(*sheet)
+    cv2.imwrite(str(sheet_path), contact_sheet(list(images), list(poses)))
+    if args.mosaic_sheet is not None:
+        write_mosaic_sheet(args.mosaic_sheet, index, poses[:MOSAIC_SHEET_SAMPLES])
+    log.info("contact sheet: %s", sheet_path)
 
 
 def write_mosaic_sheet(path: Path, index: PoolIndex, poses_2d: Sequence[np.ndarray]) -> None:
@@ -140,8 +217,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     parser = build_parser()
     args = parser.parse_args(argv)
-    if min(args.num_poses, args.views_per_pose, args.shard_size) < 1 or args.seed < 0:
-        parser.error("--num-poses, --views-per-pose and --shard-size must be >= 1, --seed >= 0")
+    if min(args.num_poses, args.views_per_pose, args.shard_size, args.workers) < 1 or args.seed < 0:
+        parser.error("--num-poses, --views-per-pose, --shard-size and --workers must be >= 1, --seed >= 0")
     try:
         run(args)
     except PoseError as exc:

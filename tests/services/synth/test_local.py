@@ -65,3 +65,40 @@ def test_local_cli_rejects_bad_arguments(tmp_path):
 def test_sheet_numbers_spread_over_the_job():
     assert sheet_numbers(5) == set(range(5))
     assert sheet_numbers(160) == set(range(0, 160, 10))
+
+
+def test_local_cli_two_workers_give_the_same_shards(tmp_path):
+    assert run_cli(tmp_path / "one") == 0 and run_cli(tmp_path / "two", "--workers", "2") == 0
+    one, two = list_shards(tmp_path / "one"), list_shards(tmp_path / "two")
+    assert [p.name for p in one] == [p.name for p in two]
+    assert [sha256_file(p) for p in one] == [sha256_file(p) for p in two]
+
+
+def test_local_cli_resumes_and_keeps_complete_shards(tmp_path):
+    out = tmp_path / "out"
+    assert run_cli(out) == 0
+    shards = list_shards(out)
+    digests = [sha256_file(p) for p in shards]
+    shards[1].unlink()  # as if the run had been killed before this shard was renamed
+    kept = shards[0].stat().st_mtime_ns
+    assert run_cli(out) == 0
+    assert [sha256_file(p) for p in list_shards(out)] == digests
+    assert shards[0].stat().st_mtime_ns == kept  # not rewritten
+
+
+def test_local_cli_refuses_to_mix_specs_in_one_folder(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert run_cli(out) == 0
+    assert run_cli(out, "--views-per-pose", "2") == 2
+    assert "another spec" in capsys.readouterr().err
+
+
+def test_local_cli_excludes_ids_from_the_pool(tmp_path):
+    ids = tmp_path / "val.json"
+    ids.write_text(json.dumps({"ids": ["lsp/im00001", "lsp/im00002"]}))
+    assert run_cli(tmp_path / "out", "--exclude-ids", str(ids)) == 0
+    used = {s.split("#")[0] for path in list_shards(tmp_path / "out") for _, _, label in iter_shard(path)
+            for s in label["source_ids"]}
+    assert used and not used & {"lsp/im00001", "lsp/im00002"}
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert manifest["spec"]["exclude_ids"] == str(ids)
