@@ -24,7 +24,7 @@ test: setup
 
 demo: setup
 	scripts/ensure_redis.sh
-	$(PY) -m scripts.demo
+	$(PY) -m scripts.demo $(DEMO_ARGS)
 
 openapi: setup
 	$(PY) scripts/gen_openapi.py

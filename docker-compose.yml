@@ -62,13 +62,10 @@ services:
       context: .
       dockerfile: services/train/Dockerfile
     environment:
-      TRAIN_REDIS_URL: redis://redis:6379/0
+      TRAIN_RUN_DIR: /models/runs/train
     volumes:
       - shards:/shards
       - models:/models
-    depends_on:
-      redis:
-        condition: service_healthy
 
   infer:
     build:
