@@ -34,7 +34,7 @@ log = logging.getLogger("services.infer")
 
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 #: Problem types are tag URIs (RFC 4151): stable names that need no web server.
-TYPE_PREFIX = "tag:pose-infer,2024:problem:"
+TYPE_PREFIX = "urn:mocap-synth:problem:"
 
 #: reason -> (status, title).
 REASONS: dict[str, tuple[int, str]] = {

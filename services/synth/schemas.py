@@ -11,7 +11,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-# The formats shared.mocap.build_library and shared.sources.load_pool read.
+# The formats shared.mocap.build_library and shared.sources.load_pool read (MOCAP_FORMATS,
+# FORMATS); spelled out here for the OpenAPI schema, and tests/services/synth/test_jobs.py checks they agree.
 MocapFormat = Literal["bvh", "h36m"]
 ImageFormat = Literal["lsp", "coco", "mpii"]
 

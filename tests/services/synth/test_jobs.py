@@ -14,9 +14,10 @@ from rq.job import Job
 from rq.job import JobStatus as RqStatus
 
 from services.synth import jobs
-from services.synth.schemas import ImageSource, JobState, SynthesisSpec
+from services.synth.schemas import ImageSource, JobState, MocapSource, SynthesisSpec
 from shared.errors import DataSourceError, InvalidInputError, PathOutsideRootError
 from shared.shards import iter_shard, list_shards, sha256_file
+from shared.mocap import MOCAP_FORMATS
 from shared.sources import FORMATS
 from shared.synthesis import sample_key
 from tests.services.synth.support import check_sample, fixture_spec
@@ -29,6 +30,7 @@ def submit(conn, settings, **overrides) -> tuple[str, SynthesisSpec]:
 
 def test_spec_formats_are_the_loaders_formats():
     assert set(get_args(ImageSource.model_fields["format"].annotation)) == set(FORMATS)
+    assert set(get_args(MocapSource.model_fields["format"].annotation)) == set(MOCAP_FORMATS)
 
 
 @pytest.mark.parametrize("chunk,expected", [(0, (0, 8)), (1, (8, 16)), (2, (16, 20))])
