@@ -14,6 +14,11 @@ from pathlib import Path, PurePosixPath
 from shared.errors import PathOutsideRootError
 
 
+#: Longest file name most file systems accept (bytes); a longer component makes
+#: os calls fail with ENAMETOOLONG, which must be the caller's 422, not a crash.
+NAME_MAX = 255
+
+
 def resolve_under(root: str | os.PathLike, user_path: str, allow_root: bool = True) -> Path:
     """Resolve a relative, user-supplied path inside ``root``.
 
@@ -25,7 +30,8 @@ def resolve_under(root: str | os.PathLike, user_path: str, allow_root: bool = Tr
     Returns the resolved absolute path, with every symlink followed.
 
     Raises PathOutsideRootError (fields ``path`` and ``reason``) when
-    ``user_path`` is empty, absolute, contains a NUL byte, or resolves (after
+    ``user_path`` is empty, absolute, contains a NUL byte or a component
+    longer than NAME_MAX bytes, or resolves (after
     ``..`` and symlinks) outside ``root``; also when it resolves to ``root``
     itself and ``allow_root`` is False.
     """
@@ -34,6 +40,9 @@ def resolve_under(root: str | os.PathLike, user_path: str, allow_root: bool = Tr
     if PurePosixPath(user_path).is_absolute() or Path(user_path).is_absolute():
         raise PathOutsideRootError(f"{user_path!r}: absolute paths are not accepted; give a path "
                                    "relative to the configured root", path=user_path, reason="absolute")
+    if any(len(part.encode()) > NAME_MAX for part in PurePosixPath(user_path).parts):
+        raise PathOutsideRootError(f"{user_path[:80]!r}...: a path component is longer than {NAME_MAX} bytes",
+                                   path=user_path[:300], reason="name too long")
     base = Path(root).resolve()
     # strict=False: an output folder does not exist yet, but every existing
     # prefix (and so every symlink on the way) is still resolved.

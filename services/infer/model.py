@@ -135,6 +135,10 @@ def estimate_upload(model: PoseModel, data: bytes, content_type: str | None, *, 
     return Estimate(image=image, decode_ms=decode_ms, model_ms=model_ms, **result)
 
 
+#: Widest image part of a rendered estimate (px).
+MAX_RENDER_WIDTH = 1600
+
+
 def render_estimate(estimate: Estimate, hypotheses: int = 3, view_px: int = 160,
                     min_height: int = 330) -> np.ndarray:
     """A picture of an answer: the top-1 2D skeleton on the image, beside 3D views.
@@ -152,12 +156,16 @@ def render_estimate(estimate: Estimate, hypotheses: int = 3, view_px: int = 160,
     sheet = tile_images(views, columns=2)
     height = max(sheet.shape[0], min_height)
     width, image_height = estimate.image_size
-    scale = height / image_height
-    shown = cv2.resize(estimate.image, (max(1, round(width * scale)), height), interpolation=cv2.INTER_AREA
-                       if scale < 1 else cv2.INTER_LINEAR)
+    # Scale to the panel's height, but never wider than MAX_RENDER_WIDTH: a
+    # 65535x8 strip is a valid upload and must not become a gigapixel PNG.
+    scale = min(height / image_height, MAX_RENDER_WIDTH / width)
+    size = (max(1, round(width * scale)), max(1, round(image_height * scale)))
+    shown = cv2.resize(estimate.image, size, interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
     # Pixel centres sit at integers, so a resize by s maps x to (x + 0.5) * s - 0.5.
-    overlay = draw_skeleton(shown, (estimate.poses_2d[0] + 0.5) * scale - 0.5,
-                            thickness=max(2, round(height / 160)))
+    drawn = draw_skeleton(shown, (estimate.poses_2d[0] + 0.5) * scale - 0.5,
+                          thickness=max(2, round(height / 160)))
+    overlay = np.full((height, drawn.shape[1], 3), 255, np.uint8)
+    overlay[:min(height, drawn.shape[0])] = drawn[:height]
     panel = np.full((height, sheet.shape[1], 3), 255, np.uint8)
     panel[:sheet.shape[0]] = sheet
     return np.hstack([overlay, panel])

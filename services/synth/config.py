@@ -27,6 +27,7 @@ class Settings(BaseSettings):
     queue: str = "synth"
     max_poses: int = Field(200_000, ge=1, description="Largest num_poses a spec may ask for.")
     max_shard_size: int = Field(100_000, ge=1)
+    max_chunks: int = Field(100_000, ge=1, description="Most shards (RQ chunk jobs) one job may have.")
     job_ttl_s: int = Field(7 * 24 * 3600, ge=60, description="How long job records stay in Redis.")
     recent_jobs: int = Field(100, ge=1, description="How many jobs GET /synthesize lists.")
 

@@ -187,6 +187,10 @@ def check_limits(spec: SynthesisSpec, settings: Settings) -> None:
     if spec.shard_size > settings.max_shard_size:
         raise InvalidInputError(f"shard_size {spec.shard_size} is over the maximum of "
                                 f"{settings.max_shard_size} (SYNTH_MAX_SHARD_SIZE)", field="shard_size")
+    if spec.num_chunks > settings.max_chunks:
+        raise InvalidInputError(f"the job would have {spec.num_chunks} shards, over the maximum of "
+                                f"{settings.max_chunks} (SYNTH_MAX_CHUNKS): raise shard_size",
+                                field="shard_size")
 
 
 def submit_job(conn: redis.Redis, settings: Settings, spec: SynthesisSpec) -> str:

@@ -210,7 +210,8 @@ def write_mosaic_sheet(path: Path, index: PoolIndex, poses_2d: Sequence[np.ndarr
     for pose_2d in poses_2d:
         composite = compose_image(index, np.asarray(pose_2d, np.float64))
         tiles += [composite.mosaic, composite.image]
-    write_png(path, tile_images(tiles, 4))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), tile_images(tiles, 4))
 
 
 def main(argv: list[str] | None = None) -> int:

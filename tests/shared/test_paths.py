@@ -71,3 +71,9 @@ def test_root_itself_only_when_allowed(root):
 def test_empty_or_nul_is_refused(root, user_path):
     with pytest.raises(PathOutsideRootError):
         resolve_under(root, user_path)
+
+
+def test_overlong_component_is_refused_not_an_os_error(tmp_path):
+    with pytest.raises(PathOutsideRootError) as err:
+        resolve_under(tmp_path, "a/" + "x" * 300)
+    assert err.value.fields["reason"] == "name too long"

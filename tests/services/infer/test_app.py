@@ -139,6 +139,14 @@ def test_render_draws_the_answer_as_png(client: httpx.Client) -> None:
     assert picture.shape == (488, 325 + 326, 3)
 
 
+def test_render_of_a_long_strip_stays_bounded(client: httpx.Client) -> None:
+    r = client.post("/estimate/render", files=upload(encode(example_crop(20000, 10))))
+    assert r.status_code == 200
+    picture = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
+    # The strip is scaled to MAX_RENDER_WIDTH = 1600 px wide (0.8 px high), beside the 326 px panel.
+    assert picture.shape == (488, 1600 + 326, 3)
+
+
 def test_health_ready_and_model_card(client: httpx.Client, model_dir: Path) -> None:
     assert client.get("/healthz").json() == {"status": "ok"}
     assert client.get("/readyz").json() == {"status": "ready"}

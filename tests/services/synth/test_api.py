@@ -41,7 +41,8 @@ def offline_api(tmp_path_factory):
     (tmp / "secret" / "joints.mat").write_bytes(b"not yours")
     os.symlink(tmp / "secret", data / "escape")
     env = {"SYNTH_REDIS_URL": f"redis://127.0.0.1:{free_port()}/0", "SYNTH_DATA_ROOT": str(data),
-           "SYNTH_OUTPUT_ROOT": str(tmp / "out"), "SYNTH_API_TOKEN": TOKEN, "SYNTH_MAX_POSES": "1000"}
+           "SYNTH_OUTPUT_ROOT": str(tmp / "out"), "SYNTH_API_TOKEN": TOKEN, "SYNTH_MAX_POSES": "1000",
+           "SYNTH_MAX_CHUNKS": "50"}
     with uvicorn_server(APP, env) as base:
         yield base
 
@@ -98,6 +99,18 @@ def test_zero_poses_is_refused(offline_api):
 def test_poses_over_the_maximum_are_refused(offline_api):
     body = assert_problem(post(offline_api, fixture_spec(num_poses=1001)), 422, "invalid-spec")
     assert body["field"] == "num_poses" and "SYNTH_MAX_POSES" in body["detail"]
+
+
+def test_too_many_shards_are_refused(offline_api):
+    body = assert_problem(post(offline_api, fixture_spec(num_poses=100, views_per_pose=10, shard_size=10)),
+                          422, "invalid-spec")
+    assert body["field"] == "shard_size" and "SYNTH_MAX_CHUNKS" in body["detail"]
+
+
+def test_overlong_path_is_refused(offline_api):
+    spec = fixture_spec(mocap_sources=[{"format": "bvh", "path": "x" * 300}])
+    body = assert_problem(post(offline_api, spec), 422, "path-outside-root")
+    assert "longer than" in body["detail"]
 
 
 def test_zero_shard_size_is_refused(offline_api):

@@ -102,3 +102,10 @@ def test_local_cli_excludes_ids_from_the_pool(tmp_path):
     assert used and not used & {"lsp/im00001", "lsp/im00002"}
     manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
     assert manifest["spec"]["exclude_ids"] == str(ids)
+
+
+def test_local_cli_writes_the_mosaic_sheet(tmp_path):
+    sheet = tmp_path / "docs" / "mosaic.png"
+    assert run_cli(tmp_path / "out", "--mosaic-sheet", str(sheet)) == 0
+    picture = cv2.imread(str(sheet))
+    assert picture is not None and picture.shape[1] > 3 * 220  # (mosaic, blended) pairs, 4 tiles a row
