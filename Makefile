@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test demo openapi bench clean-demo
+.PHONY: setup test demo openapi
 
 setup: $(STAMP)
 

@@ -12,19 +12,44 @@ import hashlib
 import io
 import json
 import os
+import subprocess
 import tarfile
 from collections import Counter
 from collections.abc import Iterator
+from functools import lru_cache
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+import shared
 from shared.errors import DataSourceError
 
 JPEG_QUALITY = 92
 SHARD_SUFFIX = ".tar"
 TMP_MARK = ".tmp-"
+
+
+def shard_name(chunk: int) -> str:
+    """The file name of a job's shard number ``chunk``."""
+    return f"shard-{chunk:05d}{SHARD_SUFFIX}"
+
+
+def chunk_range(chunk: int, shard_size: int, total: int) -> tuple[int, int]:
+    """Image numbers [start, stop) of a chunk: one shard of ``shard_size`` images out of ``total``."""
+    start = chunk * shard_size
+    return start, min(start + shard_size, total)
+
+
+@lru_cache(maxsize=1)
+def code_version() -> str:
+    """``shared.__version__``, plus ``+g<commit>`` when the code runs from a git checkout."""
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True,
+                                cwd=Path(shared.__file__).resolve().parents[1], timeout=5, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    return f"{shared.__version__}+g{commit}" if commit else shared.__version__
 
 
 def encode_jpeg(image: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:

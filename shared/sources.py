@@ -704,3 +704,15 @@ def split_ids(ids: Iterable[str], n: int, seed: int = 0) -> tuple[list[str], lis
         held.extend(groups[keys[k]])
     held_set = set(held)
     return sorted(held), [b for b in bases if b not in held_set]
+
+
+def read_id_list(path: str | os.PathLike) -> set[str]:
+    """Ids from a JSON file: a list of strings, or an object with an ``ids`` list."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise DataSourceError(str(path), f"unreadable id list: {e}") from e
+    ids = data.get("ids") if isinstance(data, dict) else data
+    if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
+        raise DataSourceError(str(path), "expected a JSON list of id strings or {\"ids\": [...]}")
+    return set(ids)

@@ -29,6 +29,7 @@ from shared.camera import CROP_SIZE, Camera, project_points, sample_views, view_
 from shared.errors import EmptyPoolError, InvalidInputError, ShapeError
 from shared.matching import PoolIndex, search
 from shared.mocap import PoseLibrary
+from shared.shards import ShardWriter, encode_jpeg
 from shared.skeleton import NUM_JOINTS
 
 #: Probability maps are evaluated every MAP_STEP px and upsampled (mosaic.py):
@@ -219,3 +220,21 @@ def iter_samples(library: PoseLibrary, index: PoolIndex, seed: int, num_poses: i
         azimuth, elevation, distance = (float(x[0]) for x in sample_views(rng, 1))
         pose_3d, _, camera = view_pose(np.asarray(library.poses[k], np.float64), azimuth, elevation, distance)
         yield n, synthesize(pose_3d, camera, index, rng, mocap_id=library.ids[k], frame=int(library.frames[k]))
+
+
+def write_shard(path, library: PoseLibrary, index: PoolIndex, seed: int, num_poses: int, views_per_pose: int,
+                start: int, stop: int, on_sample: Callable[[int], None] | None = None) -> int:
+    """Synthesise the job's images [start, stop) into one shard at ``path`` (atomically).
+
+    ``on_sample(n)`` is called after each sample is written (progress). Returns
+    the number of samples written, always stop - start: a shortfall removes the
+    shard and raises RuntimeError, so no short shard ever appears.
+    """
+    with ShardWriter(path) as writer:
+        for n, sample in iter_samples(library, index, seed, num_poses, views_per_pose, start, stop):
+            writer.write(sample_key(n), encode_jpeg(sample.image), sample.label())
+            if on_sample is not None:
+                on_sample(n)
+        if writer.count != stop - start:
+            raise RuntimeError(f"synthesis gave {writer.count} samples for [{start}, {stop})")
+    return writer.count

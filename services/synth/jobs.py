@@ -30,12 +30,10 @@ roots at different places.
 from __future__ import annotations
 
 import logging
-import subprocess
 import time
 import uuid
 from collections import Counter, OrderedDict
 from collections.abc import Callable
-from functools import lru_cache
 from pathlib import Path
 
 import redis
@@ -44,10 +42,9 @@ from rq.exceptions import AbandonedJobError, InvalidJobOperation
 from rq.job import Job
 from rq.job import JobStatus as RqStatus
 
-import shared
 from shared.errors import DataSourceError, InvalidInputError, PoseError
 from shared.paths import resolve_under
-from shared.shards import SHARD_SUFFIX, TMP_MARK, ShardWriter, encode_jpeg, write_manifest
+from shared.shards import SHARD_SUFFIX, TMP_MARK, chunk_range, code_version, shard_name, write_manifest
 from services.synth.config import Settings, get_settings
 from services.synth.schemas import ChunkError, JobState, JobStatus, Progress, SynthesisSpec, Timings
 
@@ -84,16 +81,6 @@ def output_key(output_folder: str) -> str:
 def chunk_job_id(job_id: str, chunk: int) -> str:
     """The RQ job id of one chunk (deterministic, so chunks can be found and dropped)."""
     return f"synth-{job_id}-{chunk:05d}"
-
-
-def shard_name(chunk: int) -> str:
-    return f"shard-{chunk:05d}{SHARD_SUFFIX}"
-
-
-def chunk_range(chunk: int, shard_size: int, total: int) -> tuple[int, int]:
-    """Image numbers [start, stop) of a chunk."""
-    start = chunk * shard_size
-    return start, min(start + shard_size, total)
 
 
 # --- state transitions (atomic in Redis) -------------------------------------------------------
@@ -397,7 +384,7 @@ def run_chunk(job_id: str, chunk: int) -> dict:
     is already cancelled, failed or gone. Raises DataSourceError when a source
     is missing or unreadable (the failure callback fails the job).
     """
-    from shared.synthesis import iter_samples, sample_key  # worker-only, see InputCache
+    from shared.synthesis import write_shard  # worker-only, see InputCache
 
     settings = get_settings()
     conn = _connection(settings)
@@ -415,19 +402,13 @@ def run_chunk(job_id: str, chunk: int) -> dict:
 
     start, stop = chunk_range(chunk, spec.shard_size, total)
     path = output / shard_name(chunk)
-    with ShardWriter(path) as writer:
-        for n, sample in iter_samples(library, index, spec.seed, spec.num_poses, spec.views_per_pose,
-                                      start, stop):
-            writer.write(sample_key(n), encode_jpeg(sample.image), sample.label())
-    if writer.count != stop - start:
-        path.unlink(missing_ok=True)
-        raise RuntimeError(f"chunk {chunk}: synthesis gave {writer.count} samples, expected {stop - start}")
+    count = write_shard(path, library, index, spec.seed, spec.num_poses, spec.views_per_pose, start, stop)
     seconds = time.time() - t0
-    done = conn.eval(_CHUNK_DONE, 2, job_key(job_id), done_key(job_id), chunk, writer.count, seconds,
+    done = conn.eval(_CHUNK_DONE, 2, job_key(job_id), done_key(job_id), chunk, count, seconds,
                      settings.job_ttl_s)
     if done == num_chunks:
         finalise_job(conn, job_id, settings, inputs={"library_poses": len(library), "pool_entries": len(index.pool)})
-    return {"shard": path.name, "images": writer.count, "seconds": round(seconds, 3)}
+    return {"shard": path.name, "images": count, "seconds": round(seconds, 3)}
 
 
 def finalise_job(conn: redis.Redis, job_id: str, settings: Settings, inputs: dict | None = None) -> dict | None:
@@ -487,14 +468,3 @@ def on_chunk_failure(job: Job, connection: redis.Redis, exc_type, exc_value, tb)
                 drop_queued_chunks(connection, job_id)
     except redis.RedisError:
         log.exception("job %s chunk %d: could not record failure", job_id, chunk)
-
-
-@lru_cache(maxsize=1)
-def code_version() -> str:
-    """``shared.__version__``, plus ``+g<commit>`` when the code runs from a git checkout."""
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True,
-                                cwd=Path(shared.__file__).resolve().parents[1], timeout=5, check=True).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        commit = ""
-    return f"{shared.__version__}+g{commit}" if commit else shared.__version__

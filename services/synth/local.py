@@ -29,14 +29,13 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from services.synth.jobs import chunk_range, code_version, shard_name
-from shared.errors import DataSourceError, InvalidInputError, PoseError
+from shared.errors import InvalidInputError, PoseError
 from shared.matching import PoolIndex, build_index
 from shared.mocap import build_library
 from shared.render import contact_sheet, tile_images
-from shared.shards import ShardWriter, decode_jpeg, encode_jpeg, iter_shard, write_json_atomic, write_manifest
-from shared.sources import base_id, load_pool
-from shared.synthesis import compose_image, iter_samples, sample_key
+from shared.shards import chunk_range, code_version, decode_jpeg, iter_shard, shard_name, write_json_atomic, write_manifest
+from shared.sources import base_id, load_pool, read_id_list
+from shared.synthesis import compose_image, sample_key, write_shard
 
 log = logging.getLogger("services.synth.local")
 
@@ -94,18 +93,6 @@ def job_spec(args: argparse.Namespace) -> dict:
             "exclude_ids": str(args.exclude_ids) if args.exclude_ids else None}
 
 
-def read_ids(path: Path) -> set[str]:
-    """Ids from a JSON file holding a list of ids or ``{"ids": [...]}``."""
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise DataSourceError(str(path), f"cannot read an id list: {exc}") from exc
-    ids = data["ids"] if isinstance(data, dict) and "ids" in data else data
-    if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
-        raise DataSourceError(str(path), "expected a JSON list of ids or {\"ids\": [...]}")
-    return set(ids)
-
-
 def claim_output(out: Path, spec: dict) -> None:
     """Record the spec in OUT/spec.json; refuse to mix two different jobs in one folder.
 
@@ -128,11 +115,8 @@ def synthesize_chunks(library, index: PoolIndex, args: argparse.Namespace, chunk
     with tqdm(total=images, unit="img", desc=f"synthesis[{position}]", position=position) as progress:
         for chunk in chunks:
             start, stop = chunk_range(chunk, args.shard_size, total)
-            with ShardWriter(args.out / shard_name(chunk)) as writer:
-                for n, sample in iter_samples(library, index, args.seed, args.num_poses, args.views_per_pose,
-                                              start, stop):
-                    writer.write(sample_key(n), encode_jpeg(sample.image), sample.label())
-                    progress.update(1)
+            write_shard(args.out / shard_name(chunk), library, index, args.seed, args.num_poses,
+                        args.views_per_pose, start, stop, on_sample=lambda _: progress.update(1))
 
 
 def run_workers(library, index: PoolIndex, args: argparse.Namespace, todo: list[int], total: int) -> None:
@@ -161,7 +145,7 @@ def run(args: argparse.Namespace) -> dict:
     """
     spec = job_spec(args)
     claim_output(args.out, spec)
-    exclude = read_ids(args.exclude_ids) if args.exclude_ids else None
+    exclude = read_id_list(args.exclude_ids) if args.exclude_ids else None
     library = build_library(args.mocap)
     pool = load_pool(args.images, mirror=not args.no_mirror, max_images=args.max_images, exclude_ids=exclude)
     leaked = (exclude or set()) & {base_id(i) for i in pool.ids}

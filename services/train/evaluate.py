@@ -33,7 +33,7 @@ from shared.errors import DataSourceError, InvalidInputError
 from shared.metrics import best_of_k, group_errors, mpjpe, pa_mpjpe, pose_2d_error
 from shared.modelcard import MAX_TOP_K, ONNX_NAME, OUTPUT_NAMES, load_model_card
 from shared.skeleton import EVAL_JOINTS, JOINT_GROUPS, NUM_JOINTS
-from shared.sources import Pool, pool_image
+from shared.sources import Pool, pool_image, read_id_list
 from services.train.data import ShardStream, make_loader
 
 
@@ -194,18 +194,6 @@ def evaluate_batches(predictor: Predictor, batches: Iterable[dict], k: int | Non
         gt_class = batch["label"].numpy() if with_classes else None
         ev.add(out, batch["pose_2d"].numpy(), batch["visible"].numpy(), batch["pose_3d"].numpy(), gt_class)
     return ev.summary()
-
-
-def read_id_list(path: str | os.PathLike) -> set[str]:
-    """Ids from a JSON file: a list of strings, or an object with an ``ids`` list."""
-    try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, ValueError) as e:
-        raise DataSourceError(str(path), f"unreadable id list: {e}") from e
-    ids = data.get("ids") if isinstance(data, dict) else data
-    if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
-        raise DataSourceError(str(path), "expected a JSON list of id strings or {\"ids\": [...]}")
-    return set(ids)
 
 
 def read_metrics(path: str | os.PathLike) -> dict:

@@ -16,7 +16,7 @@ from rq.job import JobStatus as RqStatus
 from services.synth import jobs
 from services.synth.schemas import ImageSource, JobState, MocapSource, SynthesisSpec
 from shared.errors import DataSourceError, InvalidInputError, PathOutsideRootError
-from shared.shards import iter_shard, list_shards, sha256_file
+from shared.shards import chunk_range, code_version, iter_shard, list_shards, sha256_file
 from shared.mocap import MOCAP_FORMATS
 from shared.sources import FORMATS
 from shared.synthesis import sample_key
@@ -35,14 +35,14 @@ def test_spec_formats_are_the_loaders_formats():
 
 @pytest.mark.parametrize("chunk,expected", [(0, (0, 8)), (1, (8, 16)), (2, (16, 20))])
 def test_chunk_range_covers_one_shard(chunk, expected):
-    assert jobs.chunk_range(chunk, shard_size=8, total=20) == expected
+    assert chunk_range(chunk, shard_size=8, total=20) == expected
 
 
 @pytest.mark.parametrize("poses,views,shard,chunks", [(4, 5, 8, 3), (4, 4, 8, 2), (1, 1, 1000, 1), (3, 180, 1000, 1)])
 def test_number_of_chunks_is_the_ceiling(poses, views, shard, chunks):
     spec = SynthesisSpec(**fixture_spec(num_poses=poses, views_per_pose=views, shard_size=shard))
     assert spec.num_chunks == chunks
-    assert sum(b - a for a, b in (jobs.chunk_range(c, shard, spec.total_images) for c in range(chunks))) \
+    assert sum(b - a for a, b in (chunk_range(c, shard, spec.total_images) for c in range(chunks))) \
         == poses * views
 
 
@@ -126,7 +126,7 @@ def test_finished_job_has_a_manifest(conn, settings, work):
     assert [s["name"] for s in manifest["shards"]] == ["shard-00000.tar", "shard-00001.tar", "shard-00002.tar"]
     assert manifest["counts"]["images"] == 20 and manifest["counts"]["shards"] == 3
     assert manifest["counts"]["library_poses"] >= 1 and manifest["counts"]["pool_entries"] >= 1
-    assert manifest["code_version"] == jobs.code_version()
+    assert manifest["code_version"] == code_version()
     assert status.timings.chunk_s > 0 and status.timings.elapsed_s >= 0
 
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from services.train import evaluate
+from shared.sources import read_id_list
 from services.train.data import read_labels, resolve_shards
 from services.train.export import export_model
 from shared import sources
@@ -93,11 +94,11 @@ def test_id_lists_are_read_as_a_list_or_an_ids_object(tmp_path):
     (tmp_path / "a.json").write_text(json.dumps(["x", "y"]))
     (tmp_path / "b.json").write_text(json.dumps({"source": "lspet", "ids": ["z"]}))
     (tmp_path / "c.json").write_text(json.dumps({"ids": [1, 2]}))
-    assert evaluate.read_id_list(tmp_path / "a.json") == {"x", "y"}
-    assert evaluate.read_id_list(tmp_path / "b.json") == {"z"}
+    assert read_id_list(tmp_path / "a.json") == {"x", "y"}
+    assert read_id_list(tmp_path / "b.json") == {"z"}
     with pytest.raises(DataSourceError):
-        evaluate.read_id_list(tmp_path / "c.json")
-    assert evaluate.read_id_list(REPO / "recipes" / "default" / "val_ids.json")
+        read_id_list(tmp_path / "c.json")
+    assert read_id_list(REPO / "recipes" / "default" / "val_ids.json")
 
 
 def test_run_eval_onnx_checkpoint_and_baseline_on_shards(trained_run, tmp_path):

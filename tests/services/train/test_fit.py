@@ -28,7 +28,7 @@ def test_loss_falls_and_validation_beats_chance(trained_run):
 
 def test_resume_continues_from_the_same_step_with_the_same_state(toy_shards, tmp_path):
     common = dict(max_steps=6, flip_prob=0.5, checkpoint_every=3)
-    straight = fit(toy_settings(toy_shards, tmp_path / "a", **common))
+    fit(toy_settings(toy_shards, tmp_path / "a", **common))
     cut = fit(toy_settings(toy_shards, tmp_path / "b", **{**common, "max_steps": 3}))
     assert (cut.start_step, cut.step) == (0, 3)
     assert load_checkpoint(tmp_path / "b")["step"] == 3
