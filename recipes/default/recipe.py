@@ -72,9 +72,13 @@ def evaluate(cfg: dict, root: Path) -> None:
     scratch = root / "model"
     export(cfg, root, scratch)
     data = (REPO / cfg["data"]).resolve()
+    # The held-out real photos (what the model card reports), with the training mean pose beside them.
     run([sys.executable, "-m", "services.train", "eval", "--model", str(scratch), "--baseline",
          "--shards", str(root / "shards"), "--lsp", str(data / "lspet"),
          "--include-ids", str(REPO / cfg["synthesis"]["exclude_ids"]), "--out", str(root / "eval.json")])
+    # The synthetic validation split (MoCap poses held out of training), for comparison.
+    run([sys.executable, "-m", "services.train", "eval", "--model", str(scratch), "--baseline",
+         "--shards", str(root / "shards"), "--split", "val", "--out", str(root / "eval_synthetic.json")])
 
 
 def main(argv: list[str] | None = None) -> None:

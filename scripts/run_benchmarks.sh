@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# Run every benchmark that the README quotes and keep their outputs under docs/benchmarks/.
+#   scripts/run_benchmarks.sh            (needs ../shared/data for the real-data figures)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+out=docs/benchmarks
+mkdir -p "$out"
+{ echo "# $(date -u +%FT%TZ) $(uname -m), $(nproc) cores, $(free -g | awk '/Mem:/{print $2}') GB"; } > "$out/machine.txt"
+OPENBLAS_NUM_THREADS=1 "$PY" benchmarks/synth_bench.py --pool 18000 --images 300 | tee "$out/synth_18000.txt"
+OPENBLAS_NUM_THREADS=1 "$PY" benchmarks/synth_bench.py --pool 80000 --images 300 | tee "$out/synth_80000.txt"
+OPENBLAS_NUM_THREADS=1 "$PY" benchmarks/synth_workers_bench.py | tee "$out/synth_workers.txt"
+"$PY" benchmarks/train_bench.py | tee "$out/train.txt"
+"$PY" benchmarks/infer_load.py --model-dir models/default --duration 10 | tee "$out/infer_load.txt"
