@@ -59,12 +59,30 @@ def fit(cfg: dict, root: Path) -> None:
     run(cmd)
 
 
+REPRODUCE = ["python -m scripts.make_sample_data  # the 500 held-out validation ids",
+             "python -m recipes.default.recipe all  # synth, fit, eval, export (each step resumable)"]
+
+
+def card_metrics(root: Path) -> Path:
+    """Real-photo and synthetic results merged into one file for the card (empty evaluations dropped)."""
+    merged = {}
+    for name in ("eval.json", "eval_synthetic.json"):
+        if (root / name).exists():
+            results = json.loads((root / name).read_text())["results"]
+            merged.update({k: v for k, v in results.items() if v.get("samples", 0) > 0})
+    path = root / "card_metrics.json"
+    path.write_text(json.dumps({"results": merged}, indent=1))
+    return path
+
+
 def export(cfg: dict, root: Path, out: Path) -> None:
-    cmd = [sys.executable, "-m", "services.train", "export", "--checkpoint", str(root / "train"),
-           "--out", str(out), "--model-id", cfg["model_id"]]
-    if (root / "eval.json").exists():
-        cmd += ["--metrics", str(root / "eval.json")]
-    run(cmd)
+    run([sys.executable, "-m", "services.train", "export", "--checkpoint", str(root / "train"),
+         "--out", str(out), "--model-id", cfg["model_id"], "--metrics", str(card_metrics(root))])
+    # The card names the commands that reproduce this model, beside the training command it records.
+    card_path = out / "model.json"
+    card = json.loads(card_path.read_text())
+    card["training"]["reproduce"] = REPRODUCE
+    card_path.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
 
 
 def evaluate(cfg: dict, root: Path) -> None:
