@@ -89,7 +89,7 @@ def synthesize(stack: ExitStack, redis_url: str, args: argparse.Namespace) -> Pa
     spec = {"mocap_sources": [{"format": "bvh", "path": "cmu"}],
             "image_sources": [{"format": "lsp", "path": "lspet-sample"}],
             "num_poses": args.poses, "views_per_pose": args.views, "seed": 0,
-            "shard_size": 100, "output": "shards"}
+            "shard_size": 100, "output": f"shards-{int(time.time())}"}
     say(f"POST /synthesize {json.dumps(spec)}")
     r = httpx.post(api + "/synthesize", json=spec, timeout=30)
     r.raise_for_status()
@@ -106,7 +106,8 @@ def synthesize(stack: ExitStack, redis_url: str, args: argparse.Namespace) -> Pa
     print()
     if status["state"] != "finished":
         sys.exit(f"synthesis {status['state']}: {status.get('failure') or status['errors']}")
-    return OUT / "shards"
+    # Each run claims a new output name: the job registry in Redis remembers old ones.
+    return OUT / spec["output"]
 
 
 def train(shards: Path, args: argparse.Namespace) -> Path:
