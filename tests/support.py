@@ -56,9 +56,15 @@ def uvicorn_server(app: str, env: dict[str, str] | None = None, ready_path: str 
             time.sleep(0.1)
         yield base
     finally:
+        stop_process(proc)
+
+
+def stop_process(proc: subprocess.Popen, timeout_s: float = 15.0) -> None:
+    """SIGTERM a child process, SIGKILL it if it is still there after timeout_s, and reap it."""
+    if proc.poll() is None:
         proc.terminate()
         try:
-            proc.wait(timeout=10)
+            proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()

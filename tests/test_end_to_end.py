@@ -15,8 +15,8 @@ import pytest
 
 from shared.shards import list_shards
 from shared.skeleton import JOINTS
-from tests.services.synth.support import start_worker, stop_worker, wait_for
-from tests.support import REPO, uvicorn_server
+from tests.services.synth.support import start_worker, wait_for
+from tests.support import REPO, stop_process, uvicorn_server
 
 SAMPLE = REPO / "data" / "sample"
 
@@ -43,7 +43,7 @@ def test_synthesize_train_export_estimate(tmp_path, redis_url):
             status = wait_for(lambda: (s := httpx.get(status_url, timeout=30).json())["state"] in
                               ("finished", "failed") and s, 300, "the synthesis job")
     finally:
-        stop_worker(worker)
+        stop_process(worker)
     assert status["state"] == "finished", status
     assert status["progress"]["done"] == 48 and len(status["shards"]) == 3
     shards = tmp_path / "shards"

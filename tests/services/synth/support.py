@@ -34,16 +34,6 @@ def start_worker(env: dict[str, str], log_path: Path) -> subprocess.Popen:
                             cwd=REPO, env={**os.environ, **env}, stdout=log, stderr=subprocess.STDOUT)
 
 
-def stop_worker(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 def wait_for(predicate: Callable[[], object], timeout_s: float, what: str, interval_s: float = 0.05):
     """Poll until predicate() is truthy; return its value (AssertionError after timeout_s)."""
     deadline = time.monotonic() + timeout_s

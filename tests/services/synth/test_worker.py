@@ -15,8 +15,8 @@ from services.synth import jobs
 from services.synth.schemas import JobState, SynthesisSpec
 from services.synth.worker import expire_dead_leases
 from shared.shards import TMP_MARK, iter_shard, list_shards
-from tests.services.synth.support import fixture_spec, read_samples, start_worker, stop_worker, wait_for
-from tests.support import REPO
+from tests.services.synth.support import fixture_spec, read_samples, start_worker, wait_for
+from tests.support import REPO, stop_process
 
 
 def submit(conn, settings, **overrides) -> str:
@@ -72,7 +72,7 @@ def test_killed_worker_chunk_is_recovered_without_duplicates(conn, settings, syn
         done.set()
         for proc in (first, second):
             if proc is not None:
-                stop_worker(proc)
+                stop_process(proc)
         reader.join()
     status = jobs.get_status(conn, job_id)
     assert status.state is JobState.finished, (tmp_path / "worker-2.log").read_text()[-3000:]
@@ -97,7 +97,7 @@ def test_missing_source_fails_the_job_and_the_worker_carries_on(conn, settings, 
         wait_for(lambda: state_of(conn, good).is_terminal, 60, "the good job to end", interval_s=0.2)
         assert proc.poll() is None
     finally:
-        stop_worker(proc)
+        stop_process(proc)
     assert state_of(conn, good) is JobState.finished
     status = jobs.get_status(conn, broken)
     assert status.state is JobState.failed
@@ -117,7 +117,7 @@ def test_cancel_lets_the_running_chunk_finish_its_shard(conn, settings, synth_en
                  not Queue(settings.queue, connection=conn).started_job_registry.get_job_ids(), 30,
                  "the worker to be idle")
     finally:
-        stop_worker(proc)
+        stop_process(proc)
     status = jobs.get_status(conn, job_id)
     assert status.state is JobState.cancelled and status.manifest is None
     assert len(status.shards) == 1 and [p.name for p in list_shards(out)] == status.shards
