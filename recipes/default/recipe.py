@@ -1,6 +1,6 @@
 """The default model's recipe: synthesise, fit, evaluate on held-out real photos, export.
 
-    python -m recipes.default.recipe [synth|fit|eval|export|all] [--root DIR]
+    python -m recipes.default.recipe [synth|fit|eval|export|regressor|all] [--root DIR]
 
 Every step is resumable: ``synth`` keeps complete shards and writes the
 missing ones, ``fit`` continues from its last checkpoint, ``eval`` and
@@ -47,16 +47,27 @@ def synth(cfg: dict, root: Path) -> None:
          "--shard-size", str(s["shard_size"]), "--workers", str(s["workers"]), "--out", str(root / "shards")])
 
 
-def fit(cfg: dict, root: Path) -> None:
-    run_dir = root / "train"
+def fit(cfg: dict, root: Path, run_name: str = "train", overrides: dict | None = None) -> None:
+    run_dir = root / run_name
     cmd = [sys.executable, "-m", "services.train", "fit"]
     if (run_dir / "checkpoint.pt").exists():
         cmd += ["--resume", "--run-dir", str(run_dir)]
     else:
         cmd += ["--shards", str(root / "shards"), "--run-dir", str(run_dir)]
-        for key, value in cfg["fit"].items():
+        for key, value in {**cfg["fit"], **(overrides or {})}.items():
             cmd += ["--" + key.replace("_", "-"), str(value)]
     run(cmd)
+
+
+def regressor(cfg: dict, root: Path) -> None:
+    """The holistic regressor baseline: same data and backbone, fit, export and evaluated on real photos."""
+    fit(cfg, root, "train_regressor", cfg["regressor"])
+    model = root / "model_regressor"
+    run([sys.executable, "-m", "services.train", "export", "--checkpoint", str(root / "train_regressor"),
+         "--out", str(model)])
+    run([sys.executable, "-m", "services.train", "eval", "--model", str(model),
+         "--lsp", str((REPO / cfg["data"]).resolve() / "lspet"),
+         "--include-ids", str(REPO / cfg["synthesis"]["exclude_ids"]), "--out", str(root / "eval_regressor.json")])
 
 
 REPRODUCE = ["python -m scripts.make_sample_data  # the 500 held-out validation ids",
@@ -101,12 +112,12 @@ def evaluate(cfg: dict, root: Path) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("step", nargs="?", default="all", choices=("synth", "fit", "eval", "export", "all"))
+    parser.add_argument("step", nargs="?", default="all", choices=("synth", "fit", "eval", "export", "regressor", "all"))
     parser.add_argument("--root", type=Path, default=REPO / "var" / "recipes" / "default")
     args = parser.parse_args(argv)
     cfg = json.loads(CONFIG.read_text())
     root = args.root.resolve()
-    steps = ("synth", "fit", "eval", "export") if args.step == "all" else (args.step,)
+    steps = ("synth", "fit", "eval", "export", "regressor") if args.step == "all" else (args.step,)
     for step in steps:
         if step == "synth":
             synth(cfg, root)
@@ -114,6 +125,8 @@ def main(argv: list[str] | None = None) -> None:
             fit(cfg, root)
         elif step == "eval":
             evaluate(cfg, root)
+        elif step == "regressor":
+            regressor(cfg, root)
         else:
             export(cfg, root, MODEL_DIR)
 
