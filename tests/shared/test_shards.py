@@ -90,3 +90,13 @@ def test_manifest(tmp_path):
     on_disk = json.loads((tmp_path / "manifest.json").read_text())
     assert on_disk == m and m["shards"][0]["sha256"] == shards.sha256_file(p)
     assert len(m["shards"][0]["sha256"]) == 64
+
+
+@pytest.mark.parametrize("chunk,expected", [(0, (0, 8)), (1, (8, 16)), (2, (16, 20))])
+def test_chunk_range_covers_one_shard(chunk, expected):
+    assert shards.chunk_range(chunk, shard_size=8, total=20) == expected
+
+
+def test_shard_name_sorts_by_chunk():
+    assert shards.shard_name(7) == "shard-00007.tar"
+    assert sorted([shards.shard_name(10), shards.shard_name(9)]) == [shards.shard_name(9), shards.shard_name(10)]

@@ -33,11 +33,6 @@ def test_spec_formats_are_the_loaders_formats():
     assert set(get_args(MocapSource.model_fields["format"].annotation)) == set(MOCAP_FORMATS)
 
 
-@pytest.mark.parametrize("chunk,expected", [(0, (0, 8)), (1, (8, 16)), (2, (16, 20))])
-def test_chunk_range_covers_one_shard(chunk, expected):
-    assert chunk_range(chunk, shard_size=8, total=20) == expected
-
-
 @pytest.mark.parametrize("poses,views,shard,chunks", [(4, 5, 8, 3), (4, 4, 8, 2), (1, 1, 1000, 1), (3, 180, 1000, 1)])
 def test_number_of_chunks_is_the_ceiling(poses, views, shard, chunks):
     spec = SynthesisSpec(**fixture_spec(num_poses=poses, views_per_pose=views, shard_size=shard))
