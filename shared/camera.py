@@ -164,3 +164,33 @@ def view_pose(pose_world: np.ndarray, azimuth_deg: float, elevation_deg: float,
     camera = Camera(float(azimuth_deg), float(elevation_deg), float(distance_mm),
                     float(RAW_FOCAL_PX * scale), float(affine[0, 2]), float(affine[1, 2]))
     return pose_3d, project_points(pose_3d, camera), camera
+
+
+def roll_view(pose_2d: np.ndarray, pose_3d: np.ndarray, roll_deg: float,
+              size: int = CROP_SIZE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Roll a view's camera about its optical axis, then re-normalise the box.
+
+    pose_2d: (14, 2) px in a normalisation box made from all 14 joints (as
+    ``view_pose`` makes it); pose_3d: (14, 3) mm, camera frame; roll_deg:
+    angle in degrees (positive turns the picture clockwise on screen, since y
+    points down). Returns (pose_2d (14, 2) px in the new box, pose_3d (14, 3)
+    mm in the rolled camera frame, affine (2, 3) taking old-box px to new-box
+    px, to warp the image with).
+
+    Exact for the pinhole camera: a roll turns the image about the principal
+    point, and since the DESIGN box is made from the joints alone, the
+    re-normalised result does not depend on the point the image is turned
+    about; here it is the box centre.
+    """
+    if pose_2d.shape != (NUM_JOINTS, 2) or pose_3d.shape != (NUM_JOINTS, 3):
+        raise ShapeError("pose_2d/pose_3d", ((NUM_JOINTS, 2), (NUM_JOINTS, 3)), (pose_2d.shape, pose_3d.shape))
+    a = np.deg2rad(roll_deg)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    centre = np.full(2, (size - 1) / 2.0)
+    turn = np.hstack([rot, (centre - rot @ centre)[:, None]])
+    affine = box_to_crop_affine(*normalisation_box(apply_affine(pose_2d, turn)), size=size)
+    # Compose: first turn, then normalise.
+    affine = np.hstack([affine[:, :2] @ rot, (affine[:, :2] @ turn[:, 2] + affine[:, 2])[:, None]])
+    rolled_3d = np.asarray(pose_3d, np.float64).copy()
+    rolled_3d[:, :2] = rolled_3d[:, :2] @ rot.T
+    return apply_affine(np.asarray(pose_2d, np.float64), affine), rolled_3d, affine

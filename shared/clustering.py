@@ -16,12 +16,13 @@ dropping the classes that end up empty.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from shared.errors import InvalidInputError, ShapeError
-from shared.skeleton import NUM_JOINTS
+from shared.skeleton import EVAL_JOINTS, NUM_JOINTS
 
 POSE_DIM = NUM_JOINTS * 3
 
@@ -126,3 +127,48 @@ def assign_classes(poses_3d: np.ndarray, classes: PoseClasses) -> np.ndarray:
     poses_3d: (N, 14, 3) mm. Returns (N,) int64 in [0, K).
     """
     return assign_nearest(flatten_poses(poses_3d), flatten_poses(classes.means_3d))
+
+
+def nearest_2d(poses_2d: np.ndarray, visible: np.ndarray, candidates_2d: np.ndarray,
+               joints: Sequence[int] = EVAL_JOINTS, chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """The candidate 2D pose that fits each query best.
+
+    poses_2d: (N, 14, 2) px; visible: (N, 14) bool; candidates_2d: (M, 14, 2)
+    px, same frame. The fit is the mean Euclidean distance over the query's
+    visible joints among ``joints`` (the evaluated 13 by default), as
+    ``metrics.mean_visible_error`` scores a prediction. Returns (index (N,)
+    int64, error (N,) float64 px); ties go to the lowest index. Raises
+    InvalidInputError for a query with no visible joint among ``joints``.
+    """
+    if poses_2d.ndim != 3 or poses_2d.shape[1:] != (NUM_JOINTS, 2):
+        raise ShapeError("poses_2d", (None, NUM_JOINTS, 2), poses_2d.shape)
+    if visible.shape != poses_2d.shape[:2]:
+        raise ShapeError("visible", poses_2d.shape[:2], visible.shape)
+    if candidates_2d.ndim != 3 or candidates_2d.shape[1:] != (NUM_JOINTS, 2) or len(candidates_2d) == 0:
+        raise ShapeError("candidates_2d", (None, NUM_JOINTS, 2), candidates_2d.shape)
+    cols = list(joints)
+    mask = np.asarray(visible, bool)[:, cols]
+    counts = mask.sum(axis=1)
+    if np.any(counts == 0):
+        raise InvalidInputError(f"{int(np.sum(counts == 0))} queries have no visible joint to fit")
+    q = np.asarray(poses_2d, np.float64)[:, cols]
+    c = np.asarray(candidates_2d, np.float64)[:, cols]
+    index, error = np.empty(len(q), np.int64), np.empty(len(q))
+    for start in range(0, len(q), chunk):
+        sl = slice(start, start + chunk)
+        d = np.linalg.norm(q[sl, None] - c[None], axis=-1)  # (n, M, J)
+        mean = (d * mask[sl, None]).sum(axis=-1) / counts[sl, None]
+        index[sl] = np.argmin(mean, axis=1)
+        error[sl] = mean[np.arange(len(mean)), index[sl]]
+    return index, error
+
+
+def assign_classes_2d(poses_2d: np.ndarray, visible: np.ndarray, classes: PoseClasses
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """The class whose mean 2D pose (its 2D answer) fits each annotated 2D pose best.
+
+    poses_2d: (N, 14, 2) px in the 220 box; visible: (N, 14) bool. Returns
+    (labels (N,) int64 in [0, K), error (N,) px): the 2D error that
+    answering the class would score (``nearest_2d``).
+    """
+    return nearest_2d(poses_2d, visible, classes.means_2d)

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 import shared
-from shared.errors import DataSourceError
+from shared.errors import DataSourceError, InvalidInputError
 
 JPEG_QUALITY = 92
 SHARD_SUFFIX = ".tar"
@@ -186,3 +186,19 @@ def write_manifest(folder: str | os.PathLike, spec: dict, counts: dict, shards: 
     }
     write_json_atomic(Path(folder) / "manifest.json", manifest)
     return manifest
+
+
+def claim_output(out: str | os.PathLike, spec: dict) -> None:
+    """Record the spec in OUT/spec.json; refuse to mix two different jobs in one folder.
+
+    Shards are deterministic given the spec, so a folder holding the shards of
+    the same spec can be resumed: complete shards are kept, not rewritten.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "spec.json"
+    if path.exists():
+        if json.loads(path.read_text()) != spec:
+            raise InvalidInputError(f"{out} holds the shards of another spec ({path}); use a new --out")
+    else:
+        write_json_atomic(path, spec)

@@ -44,6 +44,7 @@ appends ``"#m"``.
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import os
@@ -716,3 +717,11 @@ def read_id_list(path: str | os.PathLike) -> set[str]:
     if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
         raise DataSourceError(str(path), "expected a JSON list of id strings or {\"ids\": [...]}")
     return set(ids)
+
+
+def parse_source_arg(text: str) -> tuple[str, Path]:
+    """``FORMAT:PATH`` (a command-line argument) -> (format, Path); the path may itself contain ':'."""
+    fmt, sep, path = text.partition(":")
+    if not sep or not fmt or not path:
+        raise argparse.ArgumentTypeError(f"expected FORMAT:PATH, got {text!r}")
+    return fmt, Path(path)

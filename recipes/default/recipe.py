@@ -1,16 +1,31 @@
 """The default model's recipe: synthesise, fit, evaluate on held-out real photos, export.
 
-    python -m recipes.default.recipe [synth|fit|eval|export|regressor|all] [--root DIR]
+    python -m recipes.default.recipe [synth|fit|lift|finetune|eval|export|regressor|all] [--root DIR]
 
-Every step is resumable: ``synth`` keeps complete shards and writes the
-missing ones, ``fit`` continues from its last checkpoint, ``eval`` and
-``export`` are cheap and simply run again. The steps write under --root
-(default var/recipes/default); ``export`` writes models/default/.
+Steps:
+- ``synth``: the synthetic training set (paper section 3), shards in ROOT/shards.
+- ``fit``: the classifier on the synthetic images alone (the paper's
+  protocol, plus camera roll: config ``fit``), run ROOT/train.
+- ``lift``: the real pool photos, cut out with the DESIGN box and labelled
+  with the best-fitting class of ``fit`` (``services.train.lift``), in ROOT/lifted.
+- ``finetune``: ``fit``'s model trained further on the lifted photos mixed
+  with some synthetic shards (config ``finetune``), run ROOT/finetune.
+- ``eval``: each of the two runs, exported, on the held-out real photos
+  (with the mean-pose baseline) and on the synthetic validation split.
+- ``export``: the run named by config ``ship`` to models/default/.
+- ``regressor``: the holistic regressor baseline (synthetic images alone).
+
+Every step is resumable: ``synth`` and ``lift`` keep complete shards and
+write the missing ones, ``fit`` and ``finetune`` continue from their last
+checkpoint, ``eval`` and ``export`` are cheap and simply run again. The steps
+write under --root (default var/recipes/default); ``export`` writes
+models/default/.
 
 The 500 validation images (recipes/default/val_ids.json, made by
-scripts/make_sample_data.py) are kept out of the synthesis pool; the synth
-step fails if any of them is in the pool, and ``eval`` measures the model on
-exactly those real photos, cropped with the DESIGN normalisation box.
+scripts/make_sample_data.py) are kept out of the synthesis pool and out of
+the lifted photos; both steps fail if any of them gets in, and ``eval``
+measures the models on exactly those real photos, cropped with the DESIGN
+normalisation box.
 """
 
 from __future__ import annotations
@@ -53,10 +68,24 @@ def fit(cfg: dict, root: Path, run_name: str = "train", overrides: dict | None =
     if (run_dir / "checkpoint.pt").exists():
         cmd += ["--resume", "--run-dir", str(run_dir)]
     else:
-        cmd += ["--shards", str(root / "shards"), "--run-dir", str(run_dir)]
-        for key, value in {**cfg["fit"], **(overrides or {})}.items():
-            cmd += ["--" + key.replace("_", "-"), str(value)]
+        cmd += ["--run-dir", str(run_dir)]
+        for key, value in {"shards": [root / "shards"], **cfg["fit"], **(overrides or {})}.items():
+            cmd += ["--" + key.replace("_", "-"), *map(str, value if isinstance(value, list) else [value])]
     run(cmd)
+
+
+def lift(cfg: dict, root: Path) -> None:
+    data = (REPO / cfg["data"]).resolve()
+    run([sys.executable, "-m", "services.train", "lift", "--images", *with_data(cfg["synthesis"]["images"], data),
+         "--classes", str(root / "train"), "--exclude-ids", str(REPO / cfg["synthesis"]["exclude_ids"]),
+         "--shard-size", str(cfg["lift"]["shard_size"]), "--out", str(root / "lifted")])
+
+
+def finetune(cfg: dict, root: Path) -> None:
+    """``fit``'s run trained further on the lifted real photos and the first few synthetic shards."""
+    f = dict(cfg["finetune"])
+    synthetic = sorted((root / "shards").glob("shard-*.tar"))[:f.pop("synthetic_shards")]
+    fit(cfg, root, "finetune", {**f, "init_from": root / "train", "shards": [root / "lifted", *synthetic]})
 
 
 def regressor(cfg: dict, root: Path) -> None:
@@ -71,24 +100,26 @@ def regressor(cfg: dict, root: Path) -> None:
 
 
 REPRODUCE = ["python -m scripts.make_sample_data  # the 500 held-out validation ids",
-             "python -m recipes.default.recipe all  # synth, fit, eval, export (each step resumable)"]
+             "python -m recipes.default.recipe all  # synth, fit, lift, finetune, eval, export (each step resumable)"]
+#: The runs that ``eval`` measures: the synthetic-only classifier and its fine-tuned successor.
+RUNS = ("train", "finetune")
 
 
-def card_metrics(root: Path) -> Path:
-    """Real-photo and synthetic results merged into one file for the card (empty evaluations dropped)."""
+def card_metrics(root: Path, run_name: str) -> Path:
+    """A run's real-photo and synthetic results merged into one file for the card (empty evaluations dropped)."""
     merged = {}
-    for name in ("eval.json", "eval_synthetic.json"):
+    for name in (f"eval_{run_name}.json", f"eval_{run_name}_synthetic.json"):
         if (root / name).exists():
             results = json.loads((root / name).read_text())["results"]
             merged.update({k: v for k, v in results.items() if v.get("samples", 0) > 0})
-    path = root / "card_metrics.json"
+    path = root / f"card_metrics_{run_name}.json"
     path.write_text(json.dumps({"results": merged}, indent=1))
     return path
 
 
-def export(cfg: dict, root: Path, out: Path) -> None:
-    run([sys.executable, "-m", "services.train", "export", "--checkpoint", str(root / "train"),
-         "--out", str(out), "--model-id", cfg["model_id"], "--metrics", str(card_metrics(root))])
+def export(cfg: dict, root: Path, out: Path, run_name: str) -> None:
+    run([sys.executable, "-m", "services.train", "export", "--checkpoint", str(root / run_name),
+         "--out", str(out), "--model-id", cfg["model_ids"][run_name], "--metrics", str(card_metrics(root, run_name))])
     # The card names the commands that reproduce this model, beside the training command it records.
     card_path = out / "model.json"
     card = json.loads(card_path.read_text())
@@ -97,38 +128,38 @@ def export(cfg: dict, root: Path, out: Path) -> None:
 
 
 def evaluate(cfg: dict, root: Path) -> None:
-    # Export to a scratch folder first: what ships (the ONNX graph) is what is measured.
-    scratch = root / "model"
-    export(cfg, root, scratch)
     data = (REPO / cfg["data"]).resolve()
-    # The held-out real photos (what the model card reports), with the training mean pose beside them.
-    run([sys.executable, "-m", "services.train", "eval", "--model", str(scratch), "--baseline",
-         "--shards", str(root / "shards"), "--lsp", str(data / "lspet"),
-         "--include-ids", str(REPO / cfg["synthesis"]["exclude_ids"]), "--out", str(root / "eval.json")])
-    # The synthetic validation split (MoCap poses held out of training), for comparison.
-    run([sys.executable, "-m", "services.train", "eval", "--model", str(scratch), "--baseline",
-         "--shards", str(root / "shards"), "--split", "val", "--out", str(root / "eval_synthetic.json")])
+    for run_name in RUNS:
+        if not (root / run_name / "checkpoint.pt").exists():
+            continue
+        # Export to a scratch folder first: what ships (the ONNX graph) is what is measured.
+        scratch = root / f"model_{run_name}"
+        export(cfg, root, scratch, run_name)
+        # The held-out real photos (what the model card reports), with the training mean pose beside them.
+        run([sys.executable, "-m", "services.train", "eval", "--model", str(scratch), "--baseline",
+             "--shards", str(root / "shards"), "--lsp", str(data / "lspet"),
+             "--include-ids", str(REPO / cfg["synthesis"]["exclude_ids"]), "--out", str(root / f"eval_{run_name}.json")])
+        # The synthetic validation split (MoCap poses held out of training), for comparison.
+        run([sys.executable, "-m", "services.train", "eval", "--model", str(scratch), "--shards", str(root / "shards"),
+             "--split", "val", "--out", str(root / f"eval_{run_name}_synthetic.json")])
+
+
+STEPS = ("synth", "fit", "lift", "finetune", "eval", "export", "regressor")
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("step", nargs="?", default="all", choices=("synth", "fit", "eval", "export", "regressor", "all"))
+    parser.add_argument("step", nargs="?", default="all", choices=(*STEPS, "all"))
     parser.add_argument("--root", type=Path, default=REPO / "var" / "recipes" / "default")
     args = parser.parse_args(argv)
     cfg = json.loads(CONFIG.read_text())
     root = args.root.resolve()
-    steps = ("synth", "fit", "eval", "export", "regressor") if args.step == "all" else (args.step,)
-    for step in steps:
-        if step == "synth":
-            synth(cfg, root)
-        elif step == "fit":
-            fit(cfg, root)
-        elif step == "eval":
-            evaluate(cfg, root)
-        elif step == "regressor":
-            regressor(cfg, root)
+    for step in STEPS if args.step == "all" else (args.step,):
+        if step == "export":
+            export(cfg, root, MODEL_DIR, cfg["ship"])
         else:
-            export(cfg, root, MODEL_DIR)
+            {"synth": synth, "fit": fit, "lift": lift, "finetune": finetune, "eval": evaluate,
+             "regressor": regressor}[step](cfg, root)
 
 
 if __name__ == "__main__":

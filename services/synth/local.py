@@ -18,7 +18,6 @@ write through ``ShardWriter``), so a local run can stand in for a job.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import multiprocessing
 import sys
@@ -33,8 +32,9 @@ from shared.errors import InvalidInputError, PoseError
 from shared.matching import PoolIndex, build_index
 from shared.mocap import build_library
 from shared.render import contact_sheet, tile_images
-from shared.shards import chunk_range, code_version, decode_jpeg, iter_shard, shard_name, write_json_atomic, write_manifest
-from shared.sources import base_id, load_pool, read_id_list
+from shared.shards import (chunk_range, claim_output, code_version, decode_jpeg, iter_shard, shard_name,
+                           write_manifest)
+from shared.sources import base_id, load_pool, parse_source_arg, read_id_list
 from shared.synthesis import compose_image, sample_key, write_shard
 
 log = logging.getLogger("services.synth.local")
@@ -45,19 +45,11 @@ SHEET_SAMPLES = 16
 MOSAIC_SHEET_SAMPLES = 6
 
 
-def parse_source(text: str) -> tuple[str, Path]:
-    """``FORMAT:PATH`` -> (format, Path); the path may itself contain ':'."""
-    fmt, sep, path = text.partition(":")
-    if not sep or not fmt or not path:
-        raise argparse.ArgumentTypeError(f"expected FORMAT:PATH, got {text!r}")
-    return fmt, Path(path)
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m services.synth.local", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--mocap", type=parse_source, nargs="+", required=True, metavar="FORMAT:PATH",
+    parser.add_argument("--mocap", type=parse_source_arg, nargs="+", required=True, metavar="FORMAT:PATH",
                         help="MoCap sources: bvh:FILE_OR_FOLDER or h36m:NPZ_OR_FOLDER")
-    parser.add_argument("--images", type=parse_source, nargs="+", required=True, metavar="FORMAT:PATH",
+    parser.add_argument("--images", type=parse_source_arg, nargs="+", required=True, metavar="FORMAT:PATH",
                         help="2D sources: lsp:FOLDER, coco:JSON or mpii:JSON")
     parser.add_argument("--num-poses", type=int, required=True)
     parser.add_argument("--views-per-pose", type=int, default=180)
@@ -91,21 +83,6 @@ def job_spec(args: argparse.Namespace) -> dict:
             "num_poses": args.num_poses, "views_per_pose": args.views_per_pose, "seed": args.seed,
             "shard_size": args.shard_size, "max_images": args.max_images, "mirror": not args.no_mirror,
             "exclude_ids": str(args.exclude_ids) if args.exclude_ids else None}
-
-
-def claim_output(out: Path, spec: dict) -> None:
-    """Record the spec in OUT/spec.json; refuse to mix two different jobs in one folder.
-
-    Shards are deterministic given the spec, so a folder holding the shards of
-    the same spec can be resumed: complete shards are kept, not rewritten.
-    """
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "spec.json"
-    if path.exists():
-        if json.loads(path.read_text()) != spec:
-            raise InvalidInputError(f"{out} holds the shards of another spec ({path}); use a new --out")
-    else:
-        write_json_atomic(path, spec)
 
 
 def synthesize_chunks(library, index: PoolIndex, args: argparse.Namespace, chunks: list[int], total: int,

@@ -1,4 +1,4 @@
-"""The training CLI: ``python -m services.train {fit,eval,export}``.
+"""The training CLI: ``python -m services.train {fit,eval,export,lift}``.
 
 ``fit`` takes one option per field of ``config.Settings`` (``--batch-size``,
 ``--shards DIR [DIR ...]``, ...); an option not given falls back to the
@@ -21,6 +21,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from shared.errors import PoseError
+from shared.sources import parse_source_arg
 from services.train.config import Settings
 
 
@@ -66,6 +67,14 @@ def build_parser() -> argparse.ArgumentParser:
     p_exp.add_argument("--out", type=Path, required=True, help="model directory to write")
     p_exp.add_argument("--metrics", type=Path, help="eval results JSON to put in the card")
     _add_settings_options(p_exp, ("model_id",))
+
+    p_lift = sub.add_parser("lift", help="real 2D-annotated photos -> training shards of a run's pose classes")
+    p_lift.add_argument("--images", type=parse_source_arg, nargs="+", required=True, metavar="FORMAT:PATH",
+                        help="image sources: lsp:DIR, coco:JSON, mpii:JSON")
+    p_lift.add_argument("--classes", type=Path, required=True, help="a run directory or its classes.npz")
+    p_lift.add_argument("--out", type=Path, required=True, help="shard folder to write")
+    p_lift.add_argument("--exclude-ids", type=Path, help="JSON list of ids to leave out (held-out photos)")
+    p_lift.add_argument("--shard-size", type=int, default=500, help="samples per shard")
     return parser
 
 
@@ -106,6 +115,12 @@ def _run(name: str, args: dict, command: str) -> int:
             device=args.get("device", defaults.device))
         print(report["table"])
         print(json.dumps(report["results"]))
+        return 0
+    if name == "lift":
+        from services.train.lift import lift
+
+        manifest = lift(args["images"], args["classes"], args["out"], args["exclude_ids"], args["shard_size"])
+        print(json.dumps(manifest["counts"], default=str))
         return 0
     from services.train.evaluate import read_metrics
     from services.train.export import export_model

@@ -50,6 +50,7 @@ def build_card(ckpt: dict, onnx_path: Path, metrics: dict | None = None,
             "settings": ckpt.get("settings", {}),
             "class_counts": {"min": int(min(ckpt["classes"]["counts"])), "max": int(max(ckpt["classes"]["counts"]))}
             if ckpt.get("classes") is not None else None,
+            "init_from": ckpt.get("init_from"),  # the run a fine-tuned model started from, with its commands
         },
         "metrics": metrics if metrics is not None else {"validation": ckpt.get("val", {})},
         "onnx_sha256": sha,

@@ -20,12 +20,14 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="TRAIN_", extra="ignore")
 
     # Data.
-    shards: list[Path] = Field(default_factory=list, description="shard directories to train on")
+    shards: list[Path] = Field(default_factory=list, description="shard directories (or single .tar shards) to train on")
     val_fraction: float = Field(0.05, ge=0.0, lt=1.0, description="share of MoCap poses held out")
     shuffle_buffer: int = Field(2000, ge=1, description="samples in the streaming shuffle buffer")
     num_workers: int = Field(2, ge=0, description="DataLoader worker processes")
 
     # Model.
+    init_from: Path | None = Field(None, description="start from this run's weights and classes (checkpoint or "
+                                   "run directory) instead of from scratch: fine-tuning")
     arch: Arch = "compact"
     head: Head = "classifier"
     num_classes: int = Field(5000, ge=1, description="K, the number of pose classes (paper: 5000)")
@@ -45,6 +47,9 @@ class Settings(BaseSettings):
     flip_prob: float = Field(0.5, ge=0.0, le=1.0)
     colour_jitter: float = Field(0.2, ge=0.0, lt=1.0, description="max relative gain per channel")
     scale_jitter: float = Field(0.1, ge=0.0, lt=0.5, description="max relative zoom about the centre")
+    roll_prob: float = Field(0.0, ge=0.0, le=1.0, description="share of samples whose camera rolls by any angle "
+                             "(the classes are fitted on poses rolled the same way)")
+    tilt_deg: float = Field(0.0, ge=0.0, le=180.0, description="the other samples' camera tilts by up to this, degrees")
 
     # Bookkeeping.
     run_dir: Path = Path("runs/train")

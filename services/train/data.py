@@ -25,9 +25,14 @@ Choices where the paper is silent (written down here, as DESIGN.md asks):
   that mirrors the image, the 2D pose (u -> width - 1 - u, as
   ``shared.sources`` mirrors pool images) and the 3D pose (x -> -x in the
   camera frame) and swaps left and right (``skeleton.flip_joints``); then the
-  class is re-assigned from the flipped 3D pose. Then a mild zoom about the
-  image centre (2D labels follow; the 3D pose, being torso-centred and in mm,
-  does not change) and a per-channel colour gain.
+  class is re-assigned from the flipped 3D pose. Then a camera roll
+  (``camera.roll_view``: the image turns, the box is re-normalised, the 3D
+  pose turns about the optical axis, and the class is re-assigned; the image
+  border is reflected): with probability ``roll_prob`` uniform over the full
+  circle, else a tilt uniform in +-``tilt_deg``. The paper's views have no
+  roll; real photos do (tilted cameras, people upside down in flips and falls). Then a mild zoom about the image centre
+  (2D labels follow; the 3D pose, being torso-centred and in mm, does not
+  change) and a per-channel colour gain.
 - **Images** come out RGB, (3, 220, 220) uint8; the model normalises.
 """
 
@@ -46,7 +51,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from shared.camera import CROP_SIZE, apply_affine
+from shared.camera import CROP_SIZE, apply_affine, roll_view
 from shared.clustering import PoseClasses, assign_classes
 from shared.errors import DataSourceError, InvalidInputError
 from shared.shards import decode_jpeg, iter_shard, list_shards
@@ -65,27 +70,41 @@ class Augment:
     flip_prob: float = 0.5
     colour_jitter: float = 0.2
     scale_jitter: float = 0.1
+    roll_prob: float = 0.0
+    tilt_deg: float = 0.0
 
 
-NO_AUGMENT = Augment(0.0, 0.0, 0.0)
+NO_AUGMENT = Augment(0.0, 0.0, 0.0, 0.0, 0.0)
 
 
-def resolve_shards(folders: Sequence[str | os.PathLike]) -> list[Path]:
-    """All complete shards of the given folders, folder by folder, each sorted by name.
+def draw_rolls(aug: Augment, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
+    """Roll angles in degrees: uniform in +-180 with probability roll_prob, else uniform in +-tilt_deg."""
+    rolled = rng.random(n) < aug.roll_prob
+    return np.where(rolled, rng.uniform(-180.0, 180.0, n), rng.uniform(-aug.tilt_deg, aug.tilt_deg, n))
 
-    Raises DataSourceError when no folder is given, a folder is missing, or a
-    folder holds no shard.
+
+def resolve_shards(paths: Sequence[str | os.PathLike]) -> list[Path]:
+    """The complete shards of the given folders and shard files, in the order given (a folder's sorted by name).
+
+    A folder stands for all its shards; a ``*.tar`` file for itself (to train
+    on part of a folder). Raises DataSourceError when nothing is given, a path
+    is missing, or a folder holds no shard.
     """
-    if not folders:
+    if not paths:
         raise DataSourceError("shards", "no shard directory given")
     found: list[Path] = []
-    for folder in folders:
-        folder = Path(folder)
-        if not folder.is_dir():
-            raise DataSourceError(str(folder), "shard directory does not exist")
-        shards = list_shards(folder)
+    for path in paths:
+        path = Path(path)
+        if path.is_file() and path.suffix == ".tar":
+            found.append(path)
+            continue
+        if not path.exists():
+            raise DataSourceError(str(path), "shard directory does not exist")
+        if not path.is_dir():
+            raise DataSourceError(str(path), "neither a shard directory nor a .tar shard")
+        shards = list_shards(path)
         if not shards:
-            raise DataSourceError(str(folder), "shard directory holds no *.tar shard")
+            raise DataSourceError(str(path), "shard directory holds no *.tar shard")
         found.extend(shards)
     return found
 
@@ -192,6 +211,18 @@ def mirror_sample(image: np.ndarray, pose_2d: np.ndarray, pose_3d: np.ndarray, v
             mirror_visible(visible))
 
 
+def roll_sample(image: np.ndarray, pose_2d: np.ndarray, pose_3d: np.ndarray, roll_deg: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Roll the camera of a (H, W, 3) sample by ``roll_deg`` (``camera.roll_view``).
+
+    pose_2d (14, 2) px and pose_3d (14, 3) mm follow; the border is reflected.
+    """
+    pose_2d, pose_3d, affine = roll_view(pose_2d, pose_3d, roll_deg, size=image.shape[0])
+    out = cv2.warpAffine(image, affine, image.shape[1::-1], flags=cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REFLECT_101)
+    return out, pose_2d.astype(np.float32), pose_3d.astype(np.float32)
+
+
 def zoom_sample(image: np.ndarray, pose_2d: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
     """Zoom an (H, W, 3) image by ``scale`` about its centre; (14, 2) px follows."""
     h, w = image.shape[:2]
@@ -214,6 +245,10 @@ def augment_sample(image: np.ndarray, pose_2d: np.ndarray, pose_3d: np.ndarray, 
     flipped = bool(rng.random() < aug.flip_prob)
     if flipped:
         image, pose_2d, pose_3d, visible = mirror_sample(image, pose_2d, pose_3d, visible)
+    if aug.roll_prob > 0 or aug.tilt_deg > 0:
+        roll = float(draw_rolls(aug, rng))
+        if roll != 0.0:
+            image, pose_2d, pose_3d = roll_sample(image, pose_2d, pose_3d, roll)
     if aug.scale_jitter > 0:
         image, pose_2d = zoom_sample(image, pose_2d, float(rng.uniform(1 - aug.scale_jitter,
                                                                        1 + aug.scale_jitter)))

@@ -40,13 +40,15 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from shared.camera import roll_view
 from shared.clustering import PoseClasses
 from shared.errors import DataSourceError, InvalidInputError
 from shared.modelcard import MAX_TOP_K
 from shared.shards import sha256_file
 from services.train.classes import fit_pose_classes, save_classes
 from services.train.config import Settings
-from services.train.data import Augment, ShardStream, make_loader, read_labels, resolve_shards
+from services.train.data import (Augment, LabelSet, ShardStream, draw_rolls, make_loader, read_labels,
+                                 resolve_shards)
 from services.train.evaluate import TorchPredictor, evaluate_batches
 from services.train.models import ExportGraph, PoseNet, build_model, encode_regression_targets
 
@@ -54,7 +56,8 @@ CHECKPOINT_NAME = "checkpoint.pt"
 METRICS_NAME = "metrics.jsonl"
 CHECKPOINT_FORMAT = 1
 #: Settings a resumed run may not change: they define the data, the classes or the model.
-LOCKED_ON_RESUME = ("shards", "arch", "head", "num_classes", "seed", "batch_size", "val_fraction")
+LOCKED_ON_RESUME = ("shards", "arch", "head", "num_classes", "seed", "batch_size", "val_fraction", "roll_prob",
+                    "tilt_deg", "init_from")
 DECAY_FLOOR = 0.01  # the cosine decays to this fraction of lr, then stays
 
 
@@ -184,6 +187,20 @@ def resume_settings(run_dir: str | os.PathLike, overrides: dict | None = None) -
     return candidate
 
 
+def load_init(settings: Settings) -> dict:
+    """The checkpoint a fine-tuning run starts from; it must match the run's arch and head.
+
+    The run takes its weights, classes (so K too) and mean pose; optimiser,
+    schedule and step start afresh.
+    """
+    init = load_checkpoint(settings.init_from)
+    for field in ("arch", "head"):
+        if init[field] != getattr(settings, field):
+            raise InvalidInputError(f"--init-from is a {init[field]!r} {field} but this run asks for "
+                                    f"{getattr(settings, field)!r}", field=field)
+    return init
+
+
 def _setup_distributed(device: torch.device) -> tuple[int, int, torch.device]:
     """Join the torchrun process group when WORLD_SIZE > 1; returns (rank, world, device)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -198,6 +215,26 @@ def _setup_distributed(device: torch.device) -> tuple[int, int, torch.device]:
     return torch.distributed.get_rank(), world, device
 
 
+def augment_of(settings: Settings) -> Augment:
+    return Augment(settings.flip_prob, settings.colour_jitter, settings.scale_jitter, settings.roll_prob,
+                   settings.tilt_deg)
+
+
+def rolled_labels(labels: LabelSet, aug: Augment, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The (poses_3d, poses_2d) of the labels, each rolled as the augmentation would (one draw each).
+
+    The classes must tile the space of the poses that training shows, so with
+    camera roll on they are fitted on rolled poses.
+    """
+    if aug.roll_prob <= 0 and aug.tilt_deg <= 0:
+        return labels.poses_3d, labels.poses_2d
+    angles = draw_rolls(aug, np.random.default_rng([seed, 3]), len(labels.ids))
+    p3, p2 = labels.poses_3d.copy(), labels.poses_2d.copy()
+    for i in np.flatnonzero(angles):
+        p2[i], p3[i], _ = roll_view(labels.poses_2d[i], labels.poses_3d[i], float(angles[i]))
+    return p3, p2
+
+
 def _fit_classes(settings: Settings, shards: list[Path], rank: int, world: int) -> tuple[dict | None, dict, dict]:
     """Fit the classes (rank 0) and share them; returns (classes dict, mean pose, label errors)."""
     payload = [None]
@@ -209,7 +246,8 @@ def _fit_classes(settings: Settings, shards: list[Path], rank: int, world: int) 
         mean = {"pose_2d": labels.poses_2d.mean(0), "pose_3d": labels.poses_3d.mean(0)}
         classes = None
         if settings.head == "classifier":
-            pc = fit_pose_classes(labels.poses_3d, labels.poses_2d, settings.num_classes, settings.seed,
+            poses_3d, poses_2d = rolled_labels(labels, augment_of(settings), settings.seed)
+            pc = fit_pose_classes(poses_3d, poses_2d, settings.num_classes, settings.seed,
                                   settings.kmeans_batch_size)
             classes = {"means_3d": pc.means_3d, "means_2d": pc.means_2d, "counts": pc.counts}
         payload = [(classes, mean, errors)]
@@ -269,10 +307,15 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
     command = command or shlex.join([os.path.basename(sys.executable), *sys.argv])
     seed_everything(settings.seed)
 
+    init = None
     if resume:
         ckpt = load_checkpoint(ckpt_path)
         classes_d, mean_pose, label_errors = ckpt["classes"], ckpt["mean_pose"], ckpt.get("label_errors", {})
         num_classes = ckpt["num_classes"]
+    elif settings.init_from is not None:
+        ckpt, init = None, load_init(settings)
+        classes_d, mean_pose, label_errors = init["classes"], init["mean_pose"], {}
+        num_classes = init["num_classes"]
     else:
         ckpt = None
         classes_d, mean_pose, label_errors = _fit_classes(settings, shards, rank, world)
@@ -291,12 +334,14 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
         scheduler.load_state_dict(ckpt["scheduler"])
         step, epoch, batch_in_epoch = ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"]
         set_rng_state(ckpt["rng"])
+    elif init is not None:
+        net.load_state_dict(init["model"])
     start_step = step
     # The first command made the run; resumes are appended.
     commands = [*ckpt["commands"], command] if ckpt is not None else [command]
     model = nn.parallel.DistributedDataParallel(net) if world > 1 else net
 
-    augment = Augment(settings.flip_prob, settings.colour_jitter, settings.scale_jitter)
+    augment = augment_of(settings)
     train_stream = ShardStream(shards, "train", settings.val_fraction, classes, augment,
                                settings.shuffle_buffer, settings.seed)
     val_stream = ShardStream(shards, "val", settings.val_fraction, classes, rank=0, world_size=1)  # rank 0: all of it
@@ -308,6 +353,8 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
         if classes is not None and not resume:
             save_classes(run_dir / "classes.npz", classes)
     manifests = describe_manifests(settings.shards)
+    init_from = ckpt.get("init_from") if ckpt is not None else (
+        {"path": str(settings.init_from), "step": init["step"], "commands": init["commands"]} if init else None)
     log_path = run_dir / METRICS_NAME
     last_log: dict = {}
     val: dict = ckpt.get("val", {}) if ckpt is not None else {}
@@ -327,7 +374,7 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
             "rng": rng_state(), "settings": settings.model_dump(mode="json"),
             "classes": classes_d, "mean_pose": mean_pose, "label_errors": label_errors,
             "manifests": manifests, "commands": commands, "seed": settings.seed, "val": val,
-            "data_errors": train_stream.error_counts(),
+            "data_errors": train_stream.error_counts(), "init_from": init_from,
         }, ckpt_path)
 
     def run_validation() -> None:

@@ -85,3 +85,36 @@ def test_bad_input():
         cam.view_pose(bad, 0, 0, 5000)
     with pytest.raises(InvalidInputError):
         cam.normalisation_box(np.ones((14, 2)))
+
+
+def test_roll_view_quarter_turn_known_answer():
+    # A vertical stick in front of the camera: a quarter roll lays it flat.
+    pose_3d = np.zeros((14, 3))
+    pose_3d[:, 1] = np.linspace(-700.0, 700.0, 14)  # y down, mm
+    raw = cam.Camera(0, 0, 5000.0, cam.RAW_FOCAL_PX, 0.0, 0.0)
+    p2 = cam.project_points(pose_3d, raw)
+    p2 = cam.apply_affine(p2, cam.box_to_crop_affine(*cam.normalisation_box(p2)))
+    r2, r3, _ = cam.roll_view(p2, pose_3d, 90.0)
+    # x' = -y, y' = x for a +90 degree turn of (x, y).
+    np.testing.assert_allclose(r3[:, 0], -pose_3d[:, 1], atol=1e-9)
+    np.testing.assert_allclose(r3[:, 1], 0.0, atol=1e-9)
+    # In the new box the stick is horizontal, through the centre, spanning 1 / 1.4 of the box.
+    np.testing.assert_allclose(r2[:, 1], 110.0, atol=1e-9)
+    np.testing.assert_allclose(np.ptp(r2[:, 0]), 220.0 / cam.BOX_SCALE, atol=1e-9)
+    assert r2[0, 0] > r2[-1, 0]  # the top end (y = -700) now lies to the right
+
+
+def test_roll_view_is_a_camera_roll_and_undoes():
+    p3, p2, _ = cam.view_pose(_pose(3), 40.0, 15.0, 6000.0)
+    r2, r3, affine = cam.roll_view(p2, p3, 37.0)
+    # The rolled 3D pose, projected and normalised afresh, gives the rolled 2D pose.
+    raw = cam.project_points(r3, cam.Camera(0, 0, 6000.0, cam.RAW_FOCAL_PX, 0.0, 0.0))
+    np.testing.assert_allclose(cam.apply_affine(raw, cam.box_to_crop_affine(*cam.normalisation_box(raw))), r2,
+                               atol=1e-9)
+    np.testing.assert_allclose(cam.apply_affine(p2, affine), r2, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(r3, axis=1), np.linalg.norm(p3, axis=1), atol=1e-9)
+    b2, b3, _ = cam.roll_view(r2, r3, -37.0)
+    np.testing.assert_allclose(b2, p2, atol=1e-9)
+    np.testing.assert_allclose(b3, p3, atol=1e-9)
+    with pytest.raises(ShapeError):
+        cam.roll_view(p2[:5], p3, 10.0)

@@ -3,6 +3,7 @@ import pytest
 
 from shared import clustering
 from shared.errors import InvalidInputError, ShapeError
+from shared.skeleton import EVAL_JOINTS
 
 
 def test_assign_nearest_matches_brute_force_across_chunks():
@@ -48,3 +49,35 @@ def test_flatten_poses_checks_shape():
     assert clustering.flatten_poses(np.zeros((4, 14, 3))).shape == (4, 42)
     with pytest.raises(ShapeError):
         clustering.flatten_poses(np.zeros((4, 13, 3)))
+
+
+def test_nearest_2d_matches_brute_force_over_visible_evaluated_joints():
+    rng = np.random.default_rng(4)
+    queries = rng.uniform(0, 220, (300, 14, 2))
+    visible = rng.random((300, 14)) < 0.8
+    visible[:, 0] = True
+    candidates = rng.uniform(0, 220, (37, 14, 2))
+    index, error = clustering.nearest_2d(queries, visible, candidates, chunk=64)
+    for n in range(0, 300, 7):
+        scores = []
+        for m in range(37):
+            d = [np.hypot(*(queries[n, j] - candidates[m, j])) for j in EVAL_JOINTS if visible[n, j]]
+            scores.append(sum(d) / len(d))
+        assert index[n] == int(np.argmin(scores))
+        assert error[n] == pytest.approx(min(scores))
+
+
+def test_assign_classes_2d_known_answer_and_errors():
+    means_2d = np.zeros((2, 14, 2), np.float32)
+    means_2d[1] += 10.0
+    classes = clustering.PoseClasses(np.zeros((2, 14, 3), np.float32), means_2d, np.ones(2, np.int64))
+    query = np.full((1, 14, 2), 8.0)
+    visible = np.ones((1, 14), bool)
+    labels, error = clustering.assign_classes_2d(query, visible, classes)
+    assert labels.tolist() == [1] and error[0] == pytest.approx(np.hypot(2.0, 2.0))
+    # An invisible joint does not count, however far off it is.
+    query[0, 3] = -1000.0
+    visible[0, 3] = False
+    assert clustering.assign_classes_2d(query, visible, classes)[1][0] == pytest.approx(np.hypot(2.0, 2.0))
+    with pytest.raises(InvalidInputError):
+        clustering.assign_classes_2d(query, np.zeros((1, 14), bool), classes)

@@ -144,3 +144,26 @@ def test_zoom_moves_the_2d_pose_with_the_image():
     u, v = np.round(moved[0]).astype(int)
     assert zoomed[v, u].max() > 100
     np.testing.assert_allclose(moved[0], [109.5 + 1.1 * (60 - 109.5), 109.5 + 1.1 * (50 - 109.5)])
+
+
+def test_roll_turns_the_image_with_the_labels():
+    image = np.zeros((220, 220, 3), np.uint8)
+    pose_3d = np.zeros((14, 3), np.float32)
+    pose_3d[:, 1] = np.linspace(-700.0, 700.0, 14)
+    pose_2d = np.stack([np.full(14, 109.5), 110 + np.linspace(-1, 1, 14) * 110 / 1.4], axis=1).astype(np.float32)
+    image[int(round(pose_2d[0, 1])), 110] = 255  # a dot on the top joint
+    rolled, r2, r3 = data.roll_sample(image, pose_2d, pose_3d, 90.0)
+    u, v = np.round(r2[0]).astype(int)
+    assert rolled[v - 1:v + 2, u - 1:u + 2].max() > 60  # the dot moved where the label says
+    np.testing.assert_allclose(r3[:, 0], -pose_3d[:, 1], atol=1e-3)
+    assert r2.dtype == np.float32 and r3.dtype == np.float32
+
+
+def test_draw_rolls_share_and_range():
+    rng = np.random.default_rng(0)
+    angles = data.draw_rolls(data.Augment(roll_prob=0.25, tilt_deg=20.0), rng, 20000)
+    # A quarter uniform over the circle (three quarters of which lie beyond 20 degrees), the rest tilts.
+    assert abs(np.mean(np.abs(angles) > 20.0) - 0.25 * (160 / 180)) < 0.02
+    assert np.abs(angles).max() <= 180.0 and np.abs(angles).max() > 170.0
+    assert np.all(data.draw_rolls(data.Augment(tilt_deg=5.0), rng, 1000) <= 5.0)
+    assert np.all(data.draw_rolls(data.NO_AUGMENT, rng, 100) == 0)

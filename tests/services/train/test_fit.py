@@ -27,7 +27,7 @@ def test_loss_falls_and_validation_beats_chance(trained_run):
 
 
 def test_resume_continues_from_the_same_step_with_the_same_state(toy_shards, tmp_path):
-    common = dict(max_steps=6, flip_prob=0.5, checkpoint_every=3)
+    common = dict(max_steps=6, flip_prob=0.5, roll_prob=0.5, checkpoint_every=3)
     fit(toy_settings(toy_shards, tmp_path / "a", **common))
     cut = fit(toy_settings(toy_shards, tmp_path / "b", **{**common, "max_steps": 3}))
     assert (cut.start_step, cut.step) == (0, 3)
@@ -67,3 +67,51 @@ def test_lr_schedule_warms_up_then_decays_to_the_floor():
     assert lr_factor(4, 4, 100) == pytest.approx(1.0)
     assert lr_factor(100, 4, 100) == pytest.approx(0.01)
     assert lr_factor(10_000, 4, 100) == pytest.approx(0.01)
+
+
+def test_classes_are_fitted_on_poses_rolled_like_training(toy_shards):
+    import numpy as np
+
+    from services.train.data import Augment, read_labels, resolve_shards
+    from services.train.fit import rolled_labels
+    from shared.camera import roll_view
+
+    labels = read_labels(resolve_shards([toy_shards]), "all")
+    same_3d, same_2d = rolled_labels(labels, Augment(), seed=0)
+    assert same_3d is labels.poses_3d and same_2d is labels.poses_2d
+    p3, p2 = rolled_labels(labels, Augment(roll_prob=0.5), seed=0)
+    moved = np.flatnonzero(np.abs(p3 - labels.poses_3d).max(axis=(1, 2)) > 1e-3)
+    assert 0.3 * len(p3) < len(moved) < 0.7 * len(p3)
+    # Each rolled label is the camera roll of the original (lengths kept, 2D re-normalised).
+    np.testing.assert_allclose(np.linalg.norm(p3, axis=2), np.linalg.norm(labels.poses_3d, axis=2), atol=1e-3)
+    i = int(moved[0])
+    angle = np.degrees(np.arctan2(*(np.cross(labels.poses_3d[i, 0, :2], p3[i, 0, :2]),
+                                    np.dot(labels.poses_3d[i, 0, :2], p3[i, 0, :2]))))
+    want_2d, want_3d, _ = roll_view(labels.poses_2d[i], labels.poses_3d[i], float(angle))
+    np.testing.assert_allclose(p3[i], want_3d, atol=1e-2)
+    np.testing.assert_allclose(p2[i], want_2d, atol=1e-2)
+
+
+def test_init_from_starts_from_the_run_weights_and_classes(trained_run, toy_shards, tmp_path):
+    import numpy as np
+
+    from services.train.data import resolve_shards
+
+    _, base = trained_run
+    one_shard = resolve_shards([toy_shards])[0]
+    # lr ~ 0: the fine-tuned weights stay those of the run it started from.
+    tuned = fit(toy_settings(one_shard, tmp_path / "tuned", init_from=base.run_dir, num_classes=99, lr=1e-12,
+                             max_steps=2, weight_decay=0.0))
+    ckpt, init = load_checkpoint(tmp_path / "tuned"), load_checkpoint(base.run_dir)
+    assert tuned.num_classes == TOY_CLASSES and ckpt["step"] == 2
+    np.testing.assert_array_equal(ckpt["classes"]["means_3d"], init["classes"]["means_3d"])
+    assert ckpt["init_from"]["step"] == init["step"] and ckpt["init_from"]["path"] == str(base.run_dir)
+    weights = [name for name in init["model"] if "running_" not in name and "num_batches" not in name]
+    assert weights
+    for name in weights:  # (batch-norm statistics do move: they do not depend on lr)
+        torch.testing.assert_close(ckpt["model"][name], init["model"][name], rtol=1e-5, atol=1e-6, msg=name)
+    assert ckpt["settings"]["shards"] == [str(one_shard)]
+    with pytest.raises(InvalidInputError, match="head"):
+        fit(toy_settings(toy_shards, tmp_path / "bad", init_from=base.run_dir, head="regressor"))
+    with pytest.raises(DataSourceError):
+        fit(toy_settings(toy_shards, tmp_path / "bad2", init_from=tmp_path / "nothing"))

@@ -1,0 +1,71 @@
+import json
+
+import numpy as np
+import pytest
+
+from services.train import lift
+from services.train.classes import load_classes
+from services.train.evaluate import crop_pool_entry
+from shared.errors import InvalidInputError
+from shared.shards import decode_jpeg, iter_shard, list_shards
+from shared.skeleton import EVAL_JOINTS
+from shared.sources import load_pool
+from tests.support import REPO
+
+SAMPLE = REPO / "data" / "sample" / "lspet-sample"
+
+
+def test_lift_labels_pick_the_best_fitting_class_and_fill_invisible_joints(trained_run):
+    classes = load_classes(trained_run[1].run_dir / "classes.npz")
+    rng = np.random.default_rng(0)
+    poses = classes.means_2d[[2, 0, 3]] + rng.normal(0, 1.0, (3, 14, 2)).astype(np.float32)
+    visible = np.ones((3, 14), bool)
+    visible[1, 4] = False
+    poses[1, 4] = -500.0  # an invisible joint, wherever the annotation put it
+    labels, fit, filled, poses_3d = lift.lift_labels(poses, visible, classes)
+    assert labels.tolist() == [2, 0, 3]
+    # The fit is the mean visible error over the evaluated joints, as brute force gives it.
+    want = np.linalg.norm(poses[0] - classes.means_2d[2], axis=1)[list(EVAL_JOINTS)].mean()
+    assert fit[0] == pytest.approx(want, rel=1e-5)
+    np.testing.assert_array_equal(filled[1, 4], classes.means_2d[0, 4])
+    np.testing.assert_array_equal(filled[0], poses[0])
+    np.testing.assert_array_equal(poses_3d, classes.means_3d[[2, 0, 3]])
+
+
+def test_lift_writes_evaluation_crops_with_class_labels_and_leaves_held_out_ids_out(trained_run, tmp_path):
+    run_dir = trained_run[1].run_dir
+    held_out = ["lspet-sample/im00001", "lspet-sample/im00002"]
+    (tmp_path / "held_out.json").write_text(json.dumps(held_out))
+    out = tmp_path / "lifted"
+    manifest = lift.lift([("lsp", SAMPLE)], run_dir, out, tmp_path / "held_out.json", shard_size=100)
+    pool = load_pool([("lsp", SAMPLE)], mirror=False, exclude_ids=set(held_out))
+    usable = lift.usable_entries(pool)
+    assert manifest["counts"]["images"] == len(usable) and len(list_shards(out)) == -(-len(usable) // 100)
+    samples = [s for shard in list_shards(out) for s in iter_shard(shard)]
+    assert len(samples) == len(usable)
+    sources = [label["source_ids"][0] for _, _, label in samples]
+    assert not set(sources) & set(held_out)
+    # A sample is the evaluation crop of its photo, labelled with its best-fitting class.
+    key, jpeg, label = samples[5]
+    i = pool.ids.index(label["source_ids"][0])
+    crop, gt = crop_pool_entry(pool, i)
+    assert np.abs(decode_jpeg(jpeg).astype(int) - crop).mean() < 6  # JPEG noise only
+    classes = load_classes(run_dir / "classes.npz")
+    want, fit, _, _ = lift.lift_labels(gt[None], pool.visible[i][None], classes)
+    assert label["lifted"]["class"] == int(want[0]) and label["lifted"]["fit_px"] == pytest.approx(fit[0], abs=1e-3)
+    np.testing.assert_allclose(label["pose_3d"], classes.means_3d[want[0]], atol=1e-3)
+    # Rerunning the same spec keeps the shards; another classes file may not share the folder.
+    before = {p.name: p.stat().st_mtime_ns for p in list_shards(out)}
+    lift.lift([("lsp", SAMPLE)], run_dir, out, tmp_path / "held_out.json", shard_size=100)
+    assert {p.name: p.stat().st_mtime_ns for p in list_shards(out)} == before
+    with pytest.raises(InvalidInputError):
+        lift.lift([("lsp", SAMPLE)], run_dir, out, None, shard_size=100)
+
+
+def test_lift_bad_input(trained_run, tmp_path):
+    with pytest.raises(InvalidInputError):
+        lift.lift([("lsp", SAMPLE)], trained_run[1].run_dir, tmp_path / "x", shard_size=0)
+    from shared.errors import DataSourceError
+
+    with pytest.raises(DataSourceError):
+        lift.lift([("lsp", SAMPLE)], tmp_path / "no-such-run", tmp_path / "y")
