@@ -52,10 +52,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_settings_options(p_fit)
     p_fit.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its checkpoint")
 
-    p_eval = sub.add_parser("eval", help="evaluate a model, a checkpoint and/or the mean-pose baseline")
+    p_eval = sub.add_parser("eval", help="evaluate a model, a checkpoint and/or the baselines")
     p_eval.add_argument("--model", type=Path, help="model directory (model.onnx + model.json)")
     p_eval.add_argument("--checkpoint", type=Path, help="a checkpoint.pt (or its run directory)")
     p_eval.add_argument("--baseline", action="store_true", help="also the training-set mean pose")
+    p_eval.add_argument("--mediapipe", action="store_true",
+                        help="also MediaPipe BlazePose (needs its own venv: scripts/mediapipe_baseline.sh)")
     p_eval.add_argument("--split", choices=("train", "val", "all"), default="val", help="shard split")
     p_eval.add_argument("--lsp", type=Path, help="a real image set in LSP format (images/ + joints.mat)")
     p_eval.add_argument("--include-ids", type=Path, help="JSON file: evaluate only these ids")
@@ -112,7 +114,7 @@ def _run(name: str, args: dict, command: str) -> int:
             include_ids=args["include_ids"], out=args["out"],
             batch_size=args.get("eval_batch_size", defaults.eval_batch_size),
             k=args.get("oracle_k", defaults.oracle_k),
-            device=args.get("device", defaults.device))
+            device=args.get("device", defaults.device), mediapipe=args["mediapipe"])
         print(report["table"])
         print(json.dumps(report["results"]))
         return 0

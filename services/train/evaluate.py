@@ -1,4 +1,4 @@
-"""Evaluate a model (ONNX, as shipped, or a torch checkpoint) or the mean-pose baseline.
+"""Evaluate a model (ONNX, as shipped, or a torch checkpoint) or a baseline (mean pose, BlazePose).
 
 Metrics (``shared.metrics``): the 2D error in px of the 220x220 box over the
 visible joints among the 13 evaluated, overall and per joint group (the
@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Protocol
 
@@ -29,11 +29,11 @@ import numpy as np
 import torch
 
 from shared.camera import apply_affine, box_to_crop_affine, crop_to_box, normalisation_box
-from shared.errors import DataSourceError, InvalidInputError
+from shared.errors import DataSourceError, InvalidInputError, ShapeError
 from shared.metrics import best_of_k, group_errors, mpjpe, pa_mpjpe, pose_2d_error
 from shared.modelcard import MAX_TOP_K, ONNX_NAME, OUTPUT_NAMES, load_model_card
-from shared.skeleton import EVAL_JOINTS, JOINT_GROUPS, NUM_JOINTS
-from shared.sources import Pool, pool_image, read_id_list
+from shared.skeleton import COCO_KEYPOINTS, EVAL_JOINTS, JOINT_GROUPS, NUM_JOINTS
+from shared.sources import Pool, coco_to_lsp, pool_image, read_id_list
 from services.train.data import ShardStream, make_loader
 
 
@@ -111,6 +111,76 @@ class MeanPosePredictor:
         return {"scores": np.ones((b, 1), np.float32), "class_ids": np.full((b, 1), -1, np.int64),
                 "poses_3d": np.broadcast_to(self.mean_3d, (b, 1, NUM_JOINTS, 3)).copy(),
                 "poses_2d": np.broadcast_to(self.mean_2d, (b, 1, NUM_JOINTS, 2)).copy()}
+
+
+#: MediaPipe BlazePose's 33 landmarks (its ``PoseLandmark`` order) -> the COCO-17
+#: keypoint of the same body point. BlazePose's "left" is the person's left, as
+#: COCO's and LSP's.
+BLAZEPOSE_TO_COCO: dict[str, int] = {
+    "nose": 0, "l_eye": 2, "r_eye": 5, "l_ear": 7, "r_ear": 8, "l_shoulder": 11, "r_shoulder": 12,
+    "l_elbow": 13, "r_elbow": 14, "l_wrist": 15, "r_wrist": 16, "l_hip": 23, "r_hip": 24,
+    "l_knee": 25, "r_knee": 26, "l_ankle": 27, "r_ankle": 28,
+}
+BLAZEPOSE_LANDMARKS = 33
+_BLAZEPOSE_COCO_INDICES = np.array([BLAZEPOSE_TO_COCO[n] for n in COCO_KEYPOINTS], dtype=np.intp)
+
+
+def blazepose_to_lsp(landmarks: np.ndarray) -> np.ndarray:
+    """Map BlazePose landmarks to LSP-14.
+
+    landmarks: (..., 33, 2) px. Returns (..., 14, 2) float32 px.
+
+    The 12 limb joints map directly; BlazePose has neither neck nor head top,
+    so they are derived as for COCO annotations (``sources.coco_to_lsp``, all
+    points taken as seen): neck = the shoulder midpoint S; head top =
+    F + u * max(0.6 |F - S|, 0.35 |l_shoulder - r_shoulder|), F the mean of
+    both eyes and both ears and u the unit vector from S to F.
+    """
+    lm = np.asarray(landmarks, np.float64)
+    if lm.shape[-2:] != (BLAZEPOSE_LANDMARKS, 2):
+        raise ShapeError("landmarks", ("...", BLAZEPOSE_LANDMARKS, 2), lm.shape)
+    coco = lm[..., _BLAZEPOSE_COCO_INDICES, :]
+    flags = np.full(coco.shape[:-1] + (1,), 2.0)
+    return coco_to_lsp(np.concatenate([coco, flags], axis=-1))[0]
+
+
+class MediaPipePredictor:
+    """Off-the-shelf MediaPipe BlazePose (a 2D baseline; needs ``requirements/mediapipe.txt``).
+
+    Runs ``mp.solutions.pose.Pose(static_image_mode=True)`` on each crop and
+    maps its landmarks by ``blazepose_to_lsp``. model_complexity 1 ("full")
+    by default: it is the landmark model the mediapipe wheel carries, so the
+    baseline runs offline; 2 ("heavy") is fetched from storage.googleapis.com
+    on first use. Where it finds no person, it answers all 14 joints at the
+    crop centre (so the crop is scored, not skipped) and counts the miss in
+    ``no_detection``. T = 1; poses_3d are zeros (BlazePose's world landmarks are not the model's camera frame, and
+    no 3D answer is evaluated on real photos), scores 1, class_ids -1.
+    """
+
+    def __init__(self, model_complexity: int = 1) -> None:
+        try:
+            import mediapipe as mp
+        except ImportError as e:
+            raise InvalidInputError("the MediaPipe baseline needs the mediapipe package, which lives in its "
+                                    "own venv: see scripts/mediapipe_baseline.sh") from e
+        self.pose = mp.solutions.pose.Pose(static_image_mode=True, model_complexity=model_complexity)
+        self.name = "mediapipe-blazepose"
+        self.top_k = 1
+        self.no_detection = 0
+
+    def predict(self, images: np.ndarray) -> dict[str, np.ndarray]:
+        b, _, h, w = images.shape
+        poses = np.empty((b, NUM_JOINTS, 2), np.float32)
+        for i, image in enumerate(images):
+            rgb = np.ascontiguousarray(np.clip(image, 0, 255).round().astype(np.uint8).transpose(1, 2, 0))
+            found = self.pose.process(rgb).pose_landmarks
+            if found is None:
+                self.no_detection += 1
+                poses[i] = (w / 2, h / 2)
+                continue
+            poses[i] = blazepose_to_lsp(np.array([(p.x * w, p.y * h) for p in found.landmark]))
+        return {"scores": np.ones((b, 1), np.float32), "class_ids": np.full((b, 1), -1, np.int64),
+                "poses_3d": np.zeros((b, 1, NUM_JOINTS, 3), np.float32), "poses_2d": poses[:, None]}
 
 
 class Evaluation:
@@ -278,18 +348,33 @@ def format_table(results: dict[str, dict]) -> str:
         if "class_accuracy" in s:
             acc = s["class_accuracy"]
             lines.append(f"{'':<34}class accuracy: top-1 {acc['top1']:.3f}, top-{s['k']} {acc['top_k']:.3f}")
+        if "no_detection" in s:
+            lines.append(f"{'':<34}no person found in {s['no_detection']} of {s.get('samples', 0)} crops "
+                         "(scored as all joints at the crop centre)")
     return "\n".join(lines)
+
+
+def _counting_misses(predictor: Predictor, evaluate: Callable[[], dict]) -> dict:
+    """The summary ``evaluate()`` returns, plus "no_detection" (the misses during
+    this call) for a predictor that counts them."""
+    before = getattr(predictor, "no_detection", None)
+    summary = evaluate()
+    if before is not None:
+        summary["no_detection"] = predictor.no_detection - before
+    return summary
 
 
 def run_eval(model_dir: Path | None = None, checkpoint: Path | None = None, baseline: bool = False,
              shards: Sequence[Path] = (), split: str = "val", val_fraction: float = 0.05,
              lsp: Path | None = None, include_ids: Path | None = None, out: Path | None = None,
-             batch_size: int = 32, k: int | None = None, device: str = "auto") -> dict:
+             batch_size: int = 32, k: int | None = None, device: str = "auto", mediapipe: bool = False) -> dict:
     """The ``eval`` command: every requested predictor on every requested data set.
 
-    Predictors: the ONNX model in ``model_dir``, the torch ``checkpoint``, and
+    Predictors: the ONNX model in ``model_dir``, the torch ``checkpoint``,
     with ``baseline`` the mean pose of the checkpoint's training split (or of
-    the train split of ``shards`` when no checkpoint is given). Data: the
+    the train split of ``shards`` when no checkpoint is given), and with
+    ``mediapipe`` MediaPipe BlazePose (``MediaPipePredictor``; its summaries
+    add "no_detection", the crops where it found no person). Data: the
     ``split`` of ``shards`` and the LSP-format folder ``lsp`` (restricted to
     the ids of the ``include_ids`` JSON file when given). Returns
     {"results": {"{data}/{predictor}": summary}, "table": str}; writes it to
@@ -316,8 +401,10 @@ def run_eval(model_dir: Path | None = None, checkpoint: Path | None = None, base
             predictors.append(MeanPosePredictor(labels.poses_2d.mean(0), labels.poses_3d.mean(0)))
         else:
             raise InvalidInputError("the mean-pose baseline needs a checkpoint or training shards")
+    if mediapipe:
+        predictors.append(MediaPipePredictor())
     if not predictors:
-        raise InvalidInputError("nothing to evaluate: give a model directory, a checkpoint or the baseline")
+        raise InvalidInputError("nothing to evaluate: give a model directory, a checkpoint or a baseline")
     if not shards and lsp is None:
         raise InvalidInputError("no data to evaluate on: give shard directories and/or an LSP folder")
     ids = read_id_list(include_ids) if include_ids is not None else None
@@ -327,13 +414,14 @@ def run_eval(model_dir: Path | None = None, checkpoint: Path | None = None, base
 
         found = resolve_shards(shards)
         for p in predictors:
-            results[f"shards:{split}/{p.name}"] = evaluate_shards(p, found, split, val_fraction, batch_size, ids, k)
+            results[f"shards:{split}/{p.name}"] = _counting_misses(
+                p, lambda: evaluate_shards(p, found, split, val_fraction, batch_size, ids, k))
     if lsp is not None:
         from shared.sources import load_pool
 
         pool = load_pool([("lsp", Path(lsp))], mirror=False)
         for p in predictors:
-            summary = evaluate_pool(p, pool, ids, batch_size, k)
+            summary = _counting_misses(p, lambda: evaluate_pool(p, pool, ids, batch_size, k))
             summary["pool_stats"] = dict(pool.stats)  # what the loader's annotation filters dropped
             results[f"lsp:{Path(lsp).name}/{p.name}"] = summary
     report = {"results": results, "table": format_table(results)}

@@ -38,6 +38,32 @@ def test_evaluation_known_answer_top1_oracle_and_classes():
     assert ev1.summary()["pose_2d_px"]["oracle"]["all"] == pytest.approx(5.0)
 
 
+def test_blazepose_landmarks_map_to_lsp_known_answer():
+    # Runs without mediapipe: the mapping is plain numpy.
+    lm = np.full((33, 2), -1000.0)  # landmarks the mapping must not use (hands, feet, mouth, inner eyes)
+    named = {"r_shoulder": (100, 100), "l_shoulder": (140, 100), "r_elbow": (90, 130), "l_elbow": (150, 130),
+             "r_wrist": (85, 160), "l_wrist": (155, 160), "r_hip": (108, 160), "l_hip": (132, 160),
+             "r_knee": (106, 190), "l_knee": (134, 190), "r_ankle": (104, 215), "l_ankle": (136, 215)}
+    blaze = {"r_shoulder": 12, "l_shoulder": 11, "r_elbow": 14, "l_elbow": 13, "r_wrist": 16, "l_wrist": 15,
+             "r_hip": 24, "l_hip": 23, "r_knee": 26, "l_knee": 25, "r_ankle": 28, "l_ankle": 27}
+    for name, xy in named.items():
+        lm[blaze[name]] = xy
+    lm[0] = (120, 85)  # nose
+    lm[[2, 5, 7, 8]] = [(125, 78), (115, 78), (132, 82), (108, 82)]  # l/r eye, l/r ear: mean (120, 80)
+    lsp = evaluate.blazepose_to_lsp(lm)
+    assert lsp.shape == (14, 2)
+    for name, xy in named.items():
+        assert lsp[JOINT_INDEX[name]] == pytest.approx(xy)
+    assert lsp[JOINT_INDEX["neck"]] == pytest.approx((120, 100))
+    # Face point F = (120, 80) is 20 px above the shoulder midpoint; the shoulders are 40 px apart:
+    # rise = max(0.6 * 20, 0.35 * 40) = 14 px above F.
+    assert lsp[JOINT_INDEX["head_top"]] == pytest.approx((120, 66))
+    batch = evaluate.blazepose_to_lsp(np.stack([lm, lm + 5.0]))
+    assert batch.shape == (2, 14, 2) and batch[1] == pytest.approx(lsp + 5.0)
+    with pytest.raises(InvalidInputError, match="landmarks"):
+        evaluate.blazepose_to_lsp(lm[:17])
+
+
 def test_trained_model_beats_the_mean_pose_baseline(trained_run):
     result, settings = trained_run
     shards = resolve_shards(settings.shards)
