@@ -19,12 +19,11 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import sys
 import tempfile
 import threading
 import time
-from contextlib import contextmanager, nullcontext
+from contextlib import nullcontext
 from pathlib import Path
 
 import cv2
@@ -34,6 +33,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as a script: make the repo's packages importable
     sys.path.insert(0, str(REPO))
+
+from scripts.processes import uvicorn_server  # noqa: E402
 
 TARGET_P50_MS_AT_1 = 15.0
 TARGET_RPS_AT_8 = 50.0
@@ -51,34 +52,11 @@ def make_crop_jpeg(size: int = 220, seed: int = 0) -> bytes:
     return buf.tobytes()
 
 
-@contextmanager
 def started_server(model_dir: Path, threads: int, extra: list[str]):
-    """Start uvicorn over model_dir on a free port; yield its base URL."""
-    from tests.support import free_port
-
-    port = free_port()
-    env = {**os.environ, "INFER_MODEL_DIR": str(model_dir), "INFER_INTRA_OP_THREADS": str(threads)}
-    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "services.infer.app:app", "--host", "127.0.0.1",
-                             "--port", str(port), "--log-level", "warning", "--no-access-log", *extra],
-                            cwd=REPO, env=env)
-    base = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 120
-        while True:
-            if proc.poll() is not None:
-                raise SystemExit(f"the server exited with {proc.returncode}")
-            try:
-                if httpx.get(base + "/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise SystemExit("the server did not get ready within 120 s")
-            time.sleep(0.1)
-        yield base
-    finally:
-        proc.terminate()
-        proc.wait(timeout=10)
+    """uvicorn over model_dir on a free port, ready within 120 s (a context manager yielding its base URL)."""
+    env = {"INFER_MODEL_DIR": str(model_dir), "INFER_INTRA_OP_THREADS": str(threads)}
+    return uvicorn_server("services.infer.app:app", env, "/readyz", timeout_s=120.0, log=Path(os.devnull),
+                          extra=["--no-access-log", *extra])
 
 
 def run_level(base: str, jpeg: bytes, concurrency: int, duration_s: float, warmup_s: float) -> dict:

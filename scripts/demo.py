@@ -21,10 +21,12 @@ import shutil
 import subprocess
 import sys
 import time
-from contextlib import ExitStack, contextmanager
+from contextlib import ExitStack
 from pathlib import Path
 
 import httpx
+
+from scripts.processes import child_process, uvicorn_server
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "data" / "sample"
@@ -36,47 +38,13 @@ def say(msg: str) -> None:
     print(f"\n== {msg}", flush=True)
 
 
-@contextmanager
-def process(args: list[str], env: dict[str, str], log: Path):
-    """Run a child process with its output in a log file; stop it on exit."""
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with open(log, "w") as f:
-        proc = subprocess.Popen(args, cwd=REPO, env={**os.environ, **env}, stdout=f, stderr=subprocess.STDOUT)
-    try:
-        yield proc
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def serve(stack: ExitStack, app: str, env: dict[str, str], name: str, ready: str) -> str:
-    port = free_port()
-    proc = stack.enter_context(process(
-        [sys.executable, "-m", "uvicorn", app, "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
-        env, OUT / "logs" / f"{name}.log"))
-    base = f"http://127.0.0.1:{port}"
-    for _ in range(300):
-        if proc.poll() is not None:
-            sys.exit(f"{name} exited; see {OUT / 'logs' / (name + '.log')}")
-        try:
-            if httpx.get(base + ready, timeout=1).status_code == 200:
-                return base
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.1)
-    sys.exit(f"{name} did not become ready; see {OUT / 'logs' / (name + '.log')}")
+    """Start an app (its log in var/demo/logs); exit with the log's path if it does not get ready."""
+    log = OUT / "logs" / f"{name}.log"
+    try:
+        return stack.enter_context(uvicorn_server(app, env, ready, timeout_s=30.0, log=log))
+    except RuntimeError as e:
+        sys.exit(f"{name} did not start ({e}); see {log}")
 
 
 def synthesize(stack: ExitStack, redis_url: str, args: argparse.Namespace) -> Path:
@@ -84,8 +52,8 @@ def synthesize(stack: ExitStack, redis_url: str, args: argparse.Namespace) -> Pa
     say("starting the synth API and 2 workers")
     api = serve(stack, "services.synth.api:app", env, "synth-api", "/readyz")
     for i in range(2):
-        stack.enter_context(process([sys.executable, "-m", "services.synth.worker"], env,
-                                    OUT / "logs" / f"synth-worker-{i}.log"))
+        stack.enter_context(child_process([sys.executable, "-m", "services.synth.worker"], env,
+                                          OUT / "logs" / f"synth-worker-{i}.log"))
     spec = {"mocap_sources": [{"format": "bvh", "path": "cmu"}],
             "image_sources": [{"format": "lsp", "path": "lspet-sample"}],
             "num_poses": args.poses, "views_per_pose": args.views, "seed": 0,

@@ -1,0 +1,90 @@
+"""Child processes for the demo, the benchmarks and the tests: free ports, a
+uvicorn app in a subprocess, and a clean stop. One copy, used by all three."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+import httpx
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def stop_process(proc: subprocess.Popen, timeout_s: float = 15.0) -> None:
+    """SIGTERM a child process, SIGKILL it if it is still there after timeout_s, and reap it."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+@contextmanager
+def child_process(args: Sequence[str], env: dict[str, str] | None = None, log: Path | None = None
+                  ) -> Iterator[subprocess.Popen]:
+    """Run ``args`` in the repo with the current environment plus ``env``; stop it on exit.
+
+    Its output goes to ``log`` when given, else to a pipe (shown by
+    ``uvicorn_server`` when the app fails to start).
+    """
+    if log is not None:
+        log.parent.mkdir(parents=True, exist_ok=True)
+        out = open(log, "w")
+    else:
+        out = subprocess.PIPE
+    try:
+        proc = subprocess.Popen(list(args), cwd=REPO, env={**os.environ, **(env or {})}, stdout=out,
+                                stderr=subprocess.STDOUT, text=True)
+    finally:
+        if log is not None:
+            out.close()  # the child has its own copy
+    try:
+        yield proc
+    finally:
+        stop_process(proc)
+
+
+@contextmanager
+def uvicorn_server(app: str, env: dict[str, str] | None = None, ready_path: str = "/healthz",
+                   timeout_s: float = 60.0, log: Path | None = None, extra: Sequence[str] = ()) -> Iterator[str]:
+    """Run ``uvicorn APP`` on a free loopback port until ``ready_path`` answers below 500; yield its base URL.
+
+    Raises RuntimeError (with the app's output when it went to a pipe) when the
+    app exits or is not ready within timeout_s. The app is stopped when the
+    block exits.
+    """
+    port = free_port()
+    args = [sys.executable, "-m", "uvicorn", app, "--host", "127.0.0.1", "--port", str(port),
+            "--log-level", "warning", *extra]
+    with child_process(args, env, log) as proc:
+        base = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if proc.poll() is not None:
+                output = proc.stdout.read() if proc.stdout is not None else f"see {log}"
+                raise RuntimeError(f"{app} exited with {proc.returncode}:\n{output}")
+            try:
+                if httpx.get(base + ready_path, timeout=1.0).status_code < 500:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{app} did not answer {ready_path} within {timeout_s} s")
+            time.sleep(0.1)
+        yield base
