@@ -130,7 +130,7 @@ def assign_classes(poses_3d: np.ndarray, classes: PoseClasses) -> np.ndarray:
 
 
 def nearest_2d(poses_2d: np.ndarray, visible: np.ndarray, candidates_2d: np.ndarray,
-               joints: Sequence[int] = EVAL_JOINTS, chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
+               joints: Sequence[int] = EVAL_JOINTS, max_elements: int = 1 << 22) -> tuple[np.ndarray, np.ndarray]:
     """The candidate 2D pose that fits each query best.
 
     poses_2d: (N, 14, 2) px; visible: (N, 14) bool; candidates_2d: (M, 14, 2)
@@ -139,6 +139,7 @@ def nearest_2d(poses_2d: np.ndarray, visible: np.ndarray, candidates_2d: np.ndar
     ``metrics.mean_visible_error`` scores a prediction. Returns (index (N,)
     int64, error (N,) float64 px); ties go to the lowest index. Raises
     InvalidInputError for a query with no visible joint among ``joints``.
+    Queries go in chunks of about ``max_elements`` joint distances.
     """
     if poses_2d.ndim != 3 or poses_2d.shape[1:] != (NUM_JOINTS, 2):
         raise ShapeError("poses_2d", (None, NUM_JOINTS, 2), poses_2d.shape)
@@ -154,6 +155,7 @@ def nearest_2d(poses_2d: np.ndarray, visible: np.ndarray, candidates_2d: np.ndar
     q = np.asarray(poses_2d, np.float64)[:, cols]
     c = np.asarray(candidates_2d, np.float64)[:, cols]
     index, error = np.empty(len(q), np.int64), np.empty(len(q))
+    chunk = max(1, max_elements // (len(c) * len(cols)))
     for start in range(0, len(q), chunk):
         sl = slice(start, start + chunk)
         d = np.linalg.norm(q[sl, None] - c[None], axis=-1)  # (n, M, J)

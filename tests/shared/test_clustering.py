@@ -57,7 +57,7 @@ def test_nearest_2d_matches_brute_force_over_visible_evaluated_joints():
     visible = rng.random((300, 14)) < 0.8
     visible[:, 0] = True
     candidates = rng.uniform(0, 220, (37, 14, 2))
-    index, error = clustering.nearest_2d(queries, visible, candidates, chunk=64)
+    index, error = clustering.nearest_2d(queries, visible, candidates, max_elements=5000)
     for n in range(0, 300, 7):
         scores = []
         for m in range(37):
