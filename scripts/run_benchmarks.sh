@@ -12,3 +12,4 @@ OPENBLAS_NUM_THREADS=1 "$PY" benchmarks/synth_bench.py --pool 80000 --images 300
 OPENBLAS_NUM_THREADS=1 "$PY" benchmarks/synth_workers_bench.py | tee "$out/synth_workers.txt"
 "$PY" benchmarks/train_bench.py | tee "$out/train.txt"
 "$PY" benchmarks/infer_load.py --model-dir models/default --duration 10 | tee "$out/infer_load.txt"
+"$PY" benchmarks/pose_coverage.py --k 500 1000 2000 | tee "$out/pose_coverage.txt"
