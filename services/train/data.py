@@ -30,9 +30,10 @@ Choices where the paper is silent (written down here, as DESIGN.md asks):
   pose turns about the optical axis, and the class is re-assigned; the image
   border is reflected): with probability ``roll_prob`` uniform over the full
   circle, else a tilt uniform in +-``tilt_deg``. The paper's views have no
-  roll; real photos do (tilted cameras, people upside down in flips and falls). Then a mild zoom about the image centre
-  (2D labels follow; the 3D pose, being torso-centred and in mm, does not
-  change) and a per-channel colour gain.
+  roll; real photos do (tilted cameras, people upside down in flips and
+  falls). Then a mild zoom about the image centre (2D labels follow; the 3D
+  pose, being torso-centred and in mm, does not change) and a per-channel
+  colour gain.
 - **Images** come out RGB, (3, 220, 220) uint8; the model normalises.
 """
 

@@ -115,11 +115,15 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def describe_manifests(shard_dirs: list[Path]) -> list[dict]:
-    """{"path", "sha256"} of each shard directory's manifest.json (sha256 None when absent)."""
+def describe_manifests(shard_paths: list[Path]) -> list[dict]:
+    """{"path", "sha256"} of the manifest.json of each shard folder trained on (sha256 None when absent).
+
+    A single ``.tar`` shard stands for its folder's manifest; each folder is listed once.
+    """
+    folders = dict.fromkeys(Path(p).parent if Path(p).is_file() else Path(p) for p in shard_paths)
     out = []
-    for folder in shard_dirs:
-        manifest = Path(folder) / "manifest.json"
+    for folder in folders:
+        manifest = folder / "manifest.json"
         out.append({"path": str(manifest), "sha256": sha256_file(manifest) if manifest.is_file() else None})
     return out
 

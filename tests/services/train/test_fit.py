@@ -111,6 +111,7 @@ def test_init_from_starts_from_the_run_weights_and_classes(trained_run, toy_shar
     for name in weights:  # (batch-norm statistics do move: they do not depend on lr)
         torch.testing.assert_close(ckpt["model"][name], init["model"][name], rtol=1e-5, atol=1e-6, msg=name)
     assert ckpt["settings"]["shards"] == [str(one_shard)]
+    assert [m["path"] for m in ckpt["manifests"]] == [str(one_shard.parent / "manifest.json")]  # its folder's
     with pytest.raises(InvalidInputError, match="head"):
         fit(toy_settings(toy_shards, tmp_path / "bad", init_from=base.run_dir, head="regressor"))
     with pytest.raises(DataSourceError):
