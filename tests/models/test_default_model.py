@@ -1,0 +1,28 @@
+"""The shipped default model: what the recipe says it ships, valid, small, and measured on real photos."""
+
+import json
+
+from shared.modelcard import CARD_NAME, ONNX_NAME, load_model_card
+from shared.sources import read_id_list
+from tests.support import REPO
+
+MODEL = REPO / "models" / "default"
+CONFIG = json.loads((REPO / "recipes" / "default" / "config.json").read_text())
+HELD_OUT = len(read_id_list(REPO / "recipes" / "default" / "val_ids.json"))
+
+
+def test_the_default_model_is_the_recipes_shipped_run_and_under_40_mb():
+    card = load_model_card(MODEL)  # checks the card against the ONNX graph
+    assert card["id"] == CONFIG["model_ids"][CONFIG["ship"]]
+    assert (MODEL / ONNX_NAME).stat().st_size + (MODEL / CARD_NAME).stat().st_size < 40 * 2 ** 20
+    assert card["training"]["reproduce"] and card["training"]["steps"] > 0
+
+
+def test_its_card_carries_the_held_out_real_photo_metrics():
+    card = load_model_card(MODEL)
+    real = card["metrics"][f"lsp:lspet/onnx:{card['id']}"]
+    # The held-out photos that pass the annotation checks (a few do not).
+    assert 0.95 * HELD_OUT <= real["samples"] <= HELD_OUT
+    top1, oracle = real["pose_2d_px"]["top1"]["all"], real["pose_2d_px"]["oracle"]["all"]
+    assert 0 < oracle <= top1
+    assert card["metrics"]["lsp:lspet/mean-pose"]["samples"] == real["samples"]
