@@ -53,7 +53,7 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from shared.camera import CROP_SIZE, apply_affine, roll_view
-from shared.clustering import PoseClasses, assign_classes
+from shared.clustering import PoseClasses, assign_nearest, flatten_poses
 from shared.errors import DataSourceError, InvalidInputError
 from shared.shards import decode_jpeg, iter_shard, list_shards
 from shared.skeleton import NUM_JOINTS, flip_joints
@@ -288,6 +288,8 @@ class ShardStream(IterableDataset):
         self.shards = [Path(s) for s in shards]
         self.split, self.val_fraction = split, val_fraction
         self.classes, self.augment = classes, augment
+        # The class centres, flattened once (``clustering.assign_classes`` per sample, without the copy).
+        self._centres = flatten_poses(classes.means_3d) if classes is not None else None
         self.shuffle_buffer, self.seed = shuffle_buffer, seed
         self.include_ids = include_ids
         self.epoch, self.skip_batches, self.batch_size = 0, 0, 1
@@ -393,7 +395,7 @@ class ShardStream(IterableDataset):
             rng = np.random.default_rng([self.seed, self.epoch, zlib.crc32(sid.encode()), 2])
             image, pose_2d, pose_3d, visible, _ = augment_sample(image, pose_2d, pose_3d, visible,
                                                                  self.augment, rng)
-        cls = int(assign_classes(pose_3d[None], self.classes)[0]) if self.classes is not None else -1
+        cls = int(assign_nearest(flatten_poses(pose_3d[None]), self._centres)[0]) if self._centres is not None else -1
         rgb = np.ascontiguousarray(image[:, :, ::-1].transpose(2, 0, 1))
         return {"image": torch.from_numpy(rgb), "pose_2d": torch.from_numpy(pose_2d),
                 "pose_3d": torch.from_numpy(pose_3d), "visible": torch.from_numpy(visible),
