@@ -725,3 +725,15 @@ def parse_source_arg(text: str) -> tuple[str, Path]:
     if not sep or not fmt or not path:
         raise argparse.ArgumentTypeError(f"expected FORMAT:PATH, got {text!r}")
     return fmt, Path(path)
+
+
+def check_excluded(pool: Pool, exclude_ids: set[str] | None) -> None:
+    """Prove that none of ``exclude_ids`` (e.g. held-out validation photos) is in the pool.
+
+    Raises InvalidInputError naming a few of those that are (by base id, so a
+    mirrored entry counts too).
+    """
+    leaked = (exclude_ids or set()) & {base_id(i) for i in pool.ids}
+    if leaked:
+        raise InvalidInputError(f"{len(leaked)} excluded ids are in the pool, e.g. {sorted(leaked)[:3]}",
+                                count=len(leaked))

@@ -28,13 +28,13 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from shared.errors import InvalidInputError, PoseError
+from shared.errors import PoseError
 from shared.matching import PoolIndex, build_index
 from shared.mocap import build_library
 from shared.render import contact_sheet, tile_images
 from shared.shards import (chunk_range, claim_output, code_version, decode_jpeg, iter_shard, shard_name,
                            write_manifest)
-from shared.sources import base_id, load_pool, parse_source_arg, read_id_list
+from shared.sources import check_excluded, load_pool, parse_source_arg, read_id_list
 from shared.synthesis import compose_image, sample_key, write_shard
 
 log = logging.getLogger("services.synth.local")
@@ -125,9 +125,7 @@ def run(args: argparse.Namespace) -> dict:
     exclude = read_id_list(args.exclude_ids) if args.exclude_ids else None
     library = build_library(args.mocap)
     pool = load_pool(args.images, mirror=not args.no_mirror, max_images=args.max_images, exclude_ids=exclude)
-    leaked = (exclude or set()) & {base_id(i) for i in pool.ids}
-    if leaked:  # the validation set must provably stay out of the pool
-        raise InvalidInputError(f"{len(leaked)} excluded ids are in the pool, e.g. {sorted(leaked)[:3]}")
+    check_excluded(pool, exclude)  # held-out photos must provably stay out
     index = build_index(pool)
     log.info("library: %d poses; pool: %d entries", len(library), len(index.pool))
     total = args.num_poses * args.views_per_pose

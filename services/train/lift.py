@@ -38,7 +38,7 @@ from shared.errors import InvalidInputError
 from shared.shards import (chunk_range, claim_output, code_version, encode_jpeg, sha256_file, shard_name,
                            ShardWriter, write_manifest)
 from shared.skeleton import EVAL_JOINTS
-from shared.sources import Pool, base_id, load_pool, read_id_list
+from shared.sources import Pool, check_excluded, load_pool, read_id_list
 from shared.synthesis import sample_key
 from services.train.classes import load_classes
 from services.train.evaluate import crop_pool_entry
@@ -106,9 +106,7 @@ def lift(sources: list[tuple[str, Path]], classes_path: str | os.PathLike, out: 
     claim_output(out, spec)
     exclude = read_id_list(exclude_ids) if exclude_ids else None
     pool = load_pool(sources, mirror=False, exclude_ids=exclude)
-    leaked = (exclude or set()) & {base_id(i) for i in pool.ids}
-    if leaked:  # held-out photos must provably stay out of training
-        raise InvalidInputError(f"{len(leaked)} excluded ids are in the image set, e.g. {sorted(leaked)[:3]}")
+    check_excluded(pool, exclude)  # held-out photos must provably stay out
     entries = usable_entries(pool)
     if not len(entries):
         raise InvalidInputError("no annotated person with enough visible joints to lift")

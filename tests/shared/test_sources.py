@@ -397,3 +397,15 @@ def test_mpii_samples(shared_data):
     np.testing.assert_allclose(ann.poses[i, J["head_top"]], (997.002 - 1, 181.3752 - 1), atol=1e-3)
     np.testing.assert_allclose(ann.poses[i, J["neck"]], (1026.998 - 1, 281.6248 - 1), atol=1e-3)
 
+
+
+def test_check_excluded_catches_a_held_out_id_and_its_mirror():
+    from shared.sources import check_excluded
+
+    pool = load_pool([("lsp", FIXTURES / "sources" / "lspet")])  # mirrored: ids + "#m"
+    check_excluded(pool, {"lspet/other"})
+    check_excluded(pool, None)
+    with pytest.raises(InvalidInputError, match="1 excluded ids"):
+        check_excluded(pool, {pool.ids[0]})
+    with pytest.raises(InvalidInputError):
+        check_excluded(subset_pool(pool, [len(pool) - 1]), {pool.ids[0]})  # only the mirror left
