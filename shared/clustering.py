@@ -129,18 +129,9 @@ def assign_classes(poses_3d: np.ndarray, classes: PoseClasses) -> np.ndarray:
     return assign_nearest(flatten_poses(poses_3d), flatten_poses(classes.means_3d))
 
 
-def nearest_2d(poses_2d: np.ndarray, visible: np.ndarray, candidates_2d: np.ndarray,
-               joints: Sequence[int] = EVAL_JOINTS, max_elements: int = 1 << 22) -> tuple[np.ndarray, np.ndarray]:
-    """The candidate 2D pose that fits each query best.
-
-    poses_2d: (N, 14, 2) px; visible: (N, 14) bool; candidates_2d: (M, 14, 2)
-    px, same frame. The fit is the mean Euclidean distance over the query's
-    visible joints among ``joints`` (the evaluated 13 by default), as
-    ``metrics.mean_visible_error`` scores a prediction. Returns (index (N,)
-    int64, error (N,) float64 px); ties go to the lowest index. Raises
-    InvalidInputError for a query with no visible joint among ``joints``.
-    Queries go in chunks of about ``max_elements`` joint distances.
-    """
+def _check_2d(poses_2d: np.ndarray, visible: np.ndarray, candidates_2d: np.ndarray, joints: Sequence[int]
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Validated (queries (N, J, 2), mask (N, J), counts (N,), candidates (M, J, 2)) over ``joints``."""
     if poses_2d.ndim != 3 or poses_2d.shape[1:] != (NUM_JOINTS, 2):
         raise ShapeError("poses_2d", (None, NUM_JOINTS, 2), poses_2d.shape)
     if visible.shape != poses_2d.shape[:2]:
@@ -152,17 +143,62 @@ def nearest_2d(poses_2d: np.ndarray, visible: np.ndarray, candidates_2d: np.ndar
     counts = mask.sum(axis=1)
     if np.any(counts == 0):
         raise InvalidInputError(f"{int(np.sum(counts == 0))} queries have no visible joint to fit")
-    q = np.asarray(poses_2d, np.float64)[:, cols]
-    c = np.asarray(candidates_2d, np.float64)[:, cols]
+    return (np.asarray(poses_2d, np.float64)[:, cols], mask, counts,
+            np.asarray(candidates_2d, np.float64)[:, cols])
+
+
+def _fits(q: np.ndarray, mask: np.ndarray, counts: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(n, M) mean visible-joint distances of n queries to M candidates."""
+    d = np.linalg.norm(q[:, None] - c[None], axis=-1)  # (n, M, J)
+    return (d * mask[:, None]).sum(axis=-1) / counts[:, None]
+
+
+def fit_2d(poses_2d: np.ndarray, visible: np.ndarray, candidates_2d: np.ndarray,
+           joints: Sequence[int] = EVAL_JOINTS) -> np.ndarray:
+    """How well each candidate 2D pose fits each query: (N, M) float64 px.
+
+    poses_2d: (N, 14, 2) px; visible: (N, 14) bool; candidates_2d: (M, 14, 2)
+    px, same frame. The fit is the mean Euclidean distance over the query's
+    visible joints among ``joints`` (the evaluated 13 by default), as
+    ``metrics.mean_visible_error`` scores a prediction. Raises
+    InvalidInputError for a query with no visible joint among ``joints``.
+    For many queries against many candidates use ``nearest_2d`` (chunked).
+    """
+    return _fits(*_check_2d(poses_2d, visible, candidates_2d, joints))
+
+
+def nearest_2d(poses_2d: np.ndarray, visible: np.ndarray, candidates_2d: np.ndarray,
+               joints: Sequence[int] = EVAL_JOINTS, max_elements: int = 1 << 22) -> tuple[np.ndarray, np.ndarray]:
+    """The candidate 2D pose that fits each query best (the fit of ``fit_2d``).
+
+    Returns (index (N,) int64, error (N,) float64 px); ties go to the lowest
+    index. Queries go in chunks of about ``max_elements`` joint distances.
+    """
+    q, mask, counts, c = _check_2d(poses_2d, visible, candidates_2d, joints)
     index, error = np.empty(len(q), np.int64), np.empty(len(q))
-    chunk = max(1, max_elements // (len(c) * len(cols)))
+    chunk = max(1, max_elements // (len(c) * q.shape[1]))
     for start in range(0, len(q), chunk):
         sl = slice(start, start + chunk)
-        d = np.linalg.norm(q[sl, None] - c[None], axis=-1)  # (n, M, J)
-        mean = (d * mask[sl, None]).sum(axis=-1) / counts[sl, None]
+        mean = _fits(q[sl], mask[sl], counts[sl], c)
         index[sl] = np.argmin(mean, axis=1)
         error[sl] = mean[np.arange(len(mean)), index[sl]]
     return index, error
+
+
+def soft_class_targets(pose_2d: np.ndarray, visible: np.ndarray, classes: PoseClasses,
+                       temperature_px: float) -> np.ndarray:
+    """A distribution over the classes for an annotated 2D pose: softmax(-fit / temperature).
+
+    pose_2d: (14, 2) px in the 220 box; visible: (14,) bool; the fit is
+    ``fit_2d`` to each class's mean 2D pose (px). Returns (K,) float32
+    summing to 1: classes whose 2D answer fits nearly as well as the best
+    share the target, instead of one of them taking it all.
+    """
+    if temperature_px <= 0:
+        raise InvalidInputError(f"temperature must be > 0 px, got {temperature_px}")
+    fits = fit_2d(pose_2d[None], np.asarray(visible)[None], classes.means_2d)[0]
+    weights = np.exp(-(fits - fits.min()) / temperature_px)
+    return (weights / weights.sum()).astype(np.float32)
 
 
 def assign_classes_2d(poses_2d: np.ndarray, visible: np.ndarray, classes: PoseClasses

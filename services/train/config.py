@@ -51,6 +51,9 @@ class Settings(BaseSettings):
                              "(the classes are fitted on poses rolled the same way)")
     tilt_deg: float = Field(0.0, ge=0.0, le=180.0, description="the other samples' camera tilts by up to this, degrees")
 
+    soft_label_px: float = Field(0.0, ge=0.0, description="lifted real photos train toward softmax(-2D fit / this) "
+                                 "over the classes (px); 0: their one best class")
+
     # Bookkeeping.
     run_dir: Path = Path("runs/train")
     checkpoint_every: int = Field(500, ge=1)

@@ -34,6 +34,13 @@ Choices where the paper is silent (written down here, as DESIGN.md asks):
   falls). Then a mild zoom about the image centre (2D labels follow; the 3D
   pose, being torso-centred and in mm, does not change) and a per-channel
   colour gain.
+- **Soft targets** (``soft_label_px`` > 0) for lifted real photos
+  (``services.train.lift``; a label with a ``lifted`` entry): after
+  augmentation, the target is a distribution over the classes,
+  ``clustering.soft_class_targets`` of the photo's 2D pose, rather than one
+  class: many classes have nearly the same mean 2D pose, and a photo has no 3D
+  pose to choose among them. Other samples get their one class (``target``
+  one-hot).
 - **Images** come out RGB, (3, 220, 220) uint8; the model normalises.
 """
 
@@ -53,7 +60,7 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from shared.camera import CROP_SIZE, apply_affine, roll_view
-from shared.clustering import PoseClasses, assign_nearest, flatten_poses
+from shared.clustering import PoseClasses, assign_nearest, flatten_poses, soft_class_targets
 from shared.errors import DataSourceError, InvalidInputError
 from shared.shards import decode_jpeg, iter_shard, list_shards
 from shared.skeleton import NUM_JOINTS, flip_joints
@@ -281,7 +288,7 @@ class ShardStream(IterableDataset):
     def __init__(self, shards: Sequence[Path], split: str = "train", val_fraction: float = 0.05,
                  classes: PoseClasses | None = None, augment: Augment = NO_AUGMENT,
                  shuffle_buffer: int = 0, seed: int = 0, include_ids: set[str] | None = None,
-                 rank: int | None = None, world_size: int | None = None) -> None:
+                 rank: int | None = None, world_size: int | None = None, soft_label_px: float = 0.0) -> None:
         super().__init__()
         if split not in SPLITS:
             raise InvalidInputError(f"split must be one of {SPLITS}, got {split!r}")
@@ -290,6 +297,9 @@ class ShardStream(IterableDataset):
         self.classes, self.augment = classes, augment
         # The class centres, flattened once (``clustering.assign_classes`` per sample, without the copy).
         self._centres = flatten_poses(classes.means_3d) if classes is not None else None
+        if soft_label_px < 0:
+            raise InvalidInputError(f"soft_label_px must be >= 0, got {soft_label_px}")
+        self.soft_label_px = soft_label_px if classes is not None else 0.0
         self.shuffle_buffer, self.seed = shuffle_buffer, seed
         self.include_ids = include_ids
         self.epoch, self.skip_batches, self.batch_size = 0, 0, 1
@@ -377,12 +387,12 @@ class ShardStream(IterableDataset):
             if skip > 0:
                 skip -= 1
                 continue
-            item = self._decode(sample_id(shard, key), jpeg, *arrays, slot)
+            item = self._decode(sample_id(shard, key), jpeg, *arrays, slot, lifted="lifted" in label)
             if item is not None:
                 yield item
 
     def _decode(self, sid: str, jpeg: bytes, pose_2d: np.ndarray, pose_3d: np.ndarray, visible: np.ndarray,
-                slot: int) -> dict | None:
+                slot: int, lifted: bool = False) -> dict | None:
         try:
             image = decode_jpeg(jpeg)
         except ValueError:
@@ -397,9 +407,17 @@ class ShardStream(IterableDataset):
                                                                  self.augment, rng)
         cls = int(assign_nearest(flatten_poses(pose_3d[None]), self._centres)[0]) if self._centres is not None else -1
         rgb = np.ascontiguousarray(image[:, :, ::-1].transpose(2, 0, 1))
-        return {"image": torch.from_numpy(rgb), "pose_2d": torch.from_numpy(pose_2d),
+        item = {"image": torch.from_numpy(rgb), "pose_2d": torch.from_numpy(pose_2d),
                 "pose_3d": torch.from_numpy(pose_3d), "visible": torch.from_numpy(visible),
                 "label": torch.tensor(cls, dtype=torch.int64), "id": sid}
+        if self.soft_label_px > 0:
+            if lifted:
+                target = soft_class_targets(pose_2d, visible, self.classes, self.soft_label_px)
+            else:
+                target = np.zeros(self.classes.num_classes, np.float32)
+                target[cls] = 1.0
+            item["target"] = torch.from_numpy(target)
+        return item
 
 
 def make_loader(stream: ShardStream, batch_size: int, num_workers: int, drop_last: bool,

@@ -267,7 +267,8 @@ def batch_loss(net: nn.Module, head: str, batch: dict, device: torch.device) -> 
     out = net(images)
     if head == "classifier":
         target = batch["label"].to(device)
-        loss = nn.functional.cross_entropy(out, target)
+        # Soft targets where the stream gives them (lifted photos), else the one class.
+        loss = nn.functional.cross_entropy(out, batch["target"].to(device) if "target" in batch else target)
         return loss, {"accuracy": float((out.argmax(1) == target).float().mean())}
     target = encode_regression_targets(batch["pose_3d"].to(device), batch["pose_2d"].to(device))
     return nn.functional.mse_loss(out, target), {}
@@ -347,7 +348,7 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
 
     augment = augment_of(settings)
     train_stream = ShardStream(shards, "train", settings.val_fraction, classes, augment,
-                               settings.shuffle_buffer, settings.seed)
+                               settings.shuffle_buffer, settings.seed, soft_label_px=settings.soft_label_px)
     val_stream = ShardStream(shards, "val", settings.val_fraction, classes, rank=0, world_size=1)  # rank 0: all of it
     val_loader = make_loader(val_stream, settings.batch_size, 0, drop_last=False)
 

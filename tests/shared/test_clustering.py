@@ -81,3 +81,18 @@ def test_assign_classes_2d_known_answer_and_errors():
     assert clustering.assign_classes_2d(query, visible, classes)[1][0] == pytest.approx(np.hypot(2.0, 2.0))
     with pytest.raises(InvalidInputError):
         clustering.assign_classes_2d(query, np.zeros((1, 14), bool), classes)
+
+
+def test_soft_class_targets_known_answer():
+    means_2d = np.zeros((3, 14, 2), np.float32)
+    means_2d[1] += 3.0  # every joint 3 px right and down: the fit is 3 * sqrt(2)
+    means_2d[2] += 30.0
+    classes = clustering.PoseClasses(np.zeros((3, 14, 3), np.float32), means_2d, np.ones(3, np.int64))
+    target = clustering.soft_class_targets(np.zeros((14, 2)), np.ones(14, bool), classes, temperature_px=2.0)
+    w = np.exp(-np.array([0.0, 3 * np.sqrt(2), 30 * np.sqrt(2)]) / 2.0)
+    np.testing.assert_allclose(target, w / w.sum(), rtol=1e-6)
+    assert target.dtype == np.float32 and target.sum() == pytest.approx(1.0)
+    np.testing.assert_allclose(clustering.fit_2d(np.zeros((1, 14, 2)), np.ones((1, 14), bool), means_2d)[0],
+                               [0.0, 3 * np.sqrt(2), 30 * np.sqrt(2)], rtol=1e-6)
+    with pytest.raises(InvalidInputError):
+        clustering.soft_class_targets(np.zeros((14, 2)), np.ones(14, bool), classes, temperature_px=0.0)

@@ -116,3 +116,13 @@ def test_init_from_starts_from_the_run_weights_and_classes(trained_run, toy_shar
         fit(toy_settings(toy_shards, tmp_path / "bad", init_from=base.run_dir, head="regressor"))
     with pytest.raises(DataSourceError):
         fit(toy_settings(toy_shards, tmp_path / "bad2", init_from=tmp_path / "nothing"))
+
+
+def test_one_hot_soft_targets_train_exactly_like_hard_labels(toy_shards, tmp_path):
+    # The toy set has no lifted photo, so every soft target is one-hot: the same loss, the same weights.
+    common = dict(max_steps=3)
+    fit(toy_settings(toy_shards, tmp_path / "hard", **common))
+    fit(toy_settings(toy_shards, tmp_path / "soft", soft_label_px=4.0, **common))
+    a, b = load_checkpoint(tmp_path / "hard")["model"], load_checkpoint(tmp_path / "soft")["model"]
+    for name in a:
+        torch.testing.assert_close(b[name], a[name], rtol=1e-5, atol=1e-6, msg=name)

@@ -69,3 +69,24 @@ def test_lift_bad_input(trained_run, tmp_path):
 
     with pytest.raises(DataSourceError):
         lift.lift([("lsp", SAMPLE)], tmp_path / "no-such-run", tmp_path / "y")
+
+
+def test_lifted_photos_get_soft_targets_and_synthetic_samples_one_hot(trained_run, toy_shards, tmp_path):
+    from services.train.data import ShardStream, resolve_shards
+    from shared.clustering import soft_class_targets
+
+    run_dir = trained_run[1].run_dir
+    n_lifted = lift.lift([("lsp", SAMPLE)], run_dir, tmp_path / "lifted", shard_size=100)["counts"]["images"]
+    classes = load_classes(run_dir / "classes.npz")
+    shards = resolve_shards([tmp_path / "lifted", resolve_shards([toy_shards])[0]])
+    items = list(ShardStream(shards, "all", classes=classes, soft_label_px=4.0))  # in shard order
+    real, toy = items[:n_lifted], items[n_lifted:]
+    assert len(real) == n_lifted and toy
+    for x in real[:5]:
+        want = soft_class_targets(x["pose_2d"].numpy(), x["visible"].numpy(), classes, 4.0)
+        np.testing.assert_allclose(x["target"].numpy(), want, rtol=1e-6)
+    assert any(float(x["target"].max()) < 0.99 for x in real)  # shared among near-equal classes
+    for x in toy:  # synthetic samples keep their one class
+        assert float(x["target"][int(x["label"])]) == 1.0 and float(x["target"].sum()) == 1.0
+    with pytest.raises(InvalidInputError):
+        ShardStream(shards, "all", classes=classes, soft_label_px=-1.0)
