@@ -52,6 +52,17 @@ def code_version() -> str:
     return f"{shared.__version__}+g{commit}" if commit else shared.__version__
 
 
+def sample_label(pose_2d: np.ndarray, pose_3d: np.ndarray, visibility: np.ndarray, **fields: object) -> dict:
+    """The JSON label stored next to a sample's image (DESIGN.md), with ``fields`` after the poses.
+
+    pose_2d: (14, 2) px, kept to 1e-4 px; pose_3d: (14, 3) mm, kept to 1e-3 mm;
+    visibility: (14,) flags, stored as 0/1.
+    """
+    return {"pose_2d": np.round(np.asarray(pose_2d, float), 4).tolist(),
+            "pose_3d": np.round(np.asarray(pose_3d, float), 3).tolist(),
+            "visibility": [int(v) for v in visibility], **fields}
+
+
 def encode_jpeg(image: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
     """Encode an (H, W, 3) uint8 BGR image as JPEG bytes."""
     ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])

@@ -29,7 +29,7 @@ from shared.camera import CROP_SIZE, Camera, project_points, sample_views, view_
 from shared.errors import EmptyPoolError, InvalidInputError, ShapeError
 from shared.matching import PoolIndex, search
 from shared.mocap import PoseLibrary
-from shared.shards import ShardWriter, encode_jpeg
+from shared.shards import ShardWriter, encode_jpeg, sample_label
 from shared.skeleton import NUM_JOINTS
 
 #: Probability maps are evaluated every MAP_STEP px and upsampled (mosaic.py):
@@ -62,14 +62,8 @@ class Sample:
 
     def label(self) -> dict:
         """The JSON label stored next to the image in a shard (DESIGN.md)."""
-        return {
-            "pose_2d": np.round(self.pose_2d.astype(float), 4).tolist(),
-            "pose_3d": np.round(self.pose_3d.astype(float), 3).tolist(),
-            "visibility": [int(v) for v in self.visibility],
-            "camera": self.camera.to_dict(),
-            "mocap": {"id": self.mocap_id, "frame": int(self.frame)},
-            "source_ids": list(self.source_ids),
-        }
+        return sample_label(self.pose_2d, self.pose_3d, self.visibility, camera=self.camera.to_dict(),
+                            mocap={"id": self.mocap_id, "frame": int(self.frame)}, source_ids=list(self.source_ids))
 
 
 @dataclass

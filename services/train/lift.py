@@ -35,8 +35,8 @@ import numpy as np
 
 from shared.clustering import PoseClasses, assign_classes_2d
 from shared.errors import InvalidInputError
-from shared.shards import (chunk_range, claim_output, code_version, encode_jpeg, sha256_file, shard_name,
-                           ShardWriter, write_manifest)
+from shared.shards import (chunk_range, claim_output, code_version, encode_jpeg, sample_label, sha256_file,
+                           shard_name, ShardWriter, write_manifest)
 from shared.skeleton import EVAL_JOINTS
 from shared.sources import Pool, check_excluded, load_pool, read_id_list
 from shared.synthesis import sample_key
@@ -75,13 +75,10 @@ def write_lifted_shard(path: Path, pool: Pool, entries: np.ndarray, first: int, 
     labels, fit, poses_2d, poses_3d = lift_labels(np.stack(gts), visible, classes)
     with ShardWriter(path) as writer:
         for n, i in enumerate(entries):
-            writer.write(sample_key(first + n), encode_jpeg(crops[n]), {
-                "pose_2d": np.round(poses_2d[n].astype(float), 4).tolist(),
-                "pose_3d": np.round(poses_3d[n].astype(float), 3).tolist(),
-                "visibility": [int(v) for v in visible[n]],
-                "source_ids": [pool.ids[int(i)]],
-                "lifted": {"class": int(labels[n]), "fit_px": round(float(fit[n]), 3), "classes_sha256": classes_sha},
-            })
+            lifted = {"class": int(labels[n]), "fit_px": round(float(fit[n]), 3), "classes_sha256": classes_sha}
+            writer.write(sample_key(first + n), encode_jpeg(crops[n]),
+                         sample_label(poses_2d[n], poses_3d[n], visible[n], source_ids=[pool.ids[int(i)]],
+                                      lifted=lifted))
     return len(entries)
 
 

@@ -100,3 +100,14 @@ def test_chunk_range_covers_one_shard(chunk, expected):
 def test_shard_name_sorts_by_chunk():
     assert shards.shard_name(7) == "shard-00007.tar"
     assert sorted([shards.shard_name(10), shards.shard_name(9)]) == [shards.shard_name(9), shards.shard_name(10)]
+
+
+def test_sample_label_rounds_the_poses_and_keeps_fields_after_them():
+    from shared.shards import sample_label
+
+    pose_2d = np.full((14, 2), 1.234567)
+    pose_3d = np.full((14, 3), -9.87654)
+    label = sample_label(pose_2d, pose_3d, np.array([True] * 13 + [False]), source_ids=["a"], mocap={"id": "m"})
+    assert list(label) == ["pose_2d", "pose_3d", "visibility", "source_ids", "mocap"]
+    assert label["pose_2d"][0] == [1.2346, 1.2346] and label["pose_3d"][13] == [-9.877, -9.877, -9.877]
+    assert label["visibility"] == [1] * 13 + [0]
