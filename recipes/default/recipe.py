@@ -138,10 +138,12 @@ def evaluate(cfg: dict, root: Path) -> None:
         # The held-out real photos (what the model card reports), with the training mean pose beside them.
         run([sys.executable, "-m", "services.train", "eval", "--model", str(scratch), "--baseline",
              "--shards", str(root / "shards"), "--lsp", str(data / "lspet"),
-             "--include-ids", str(REPO / cfg["synthesis"]["exclude_ids"]), "--out", str(root / f"eval_{run_name}.json")])
+             "--include-ids", str(REPO / cfg["synthesis"]["exclude_ids"]),
+             "--out", str(root / f"eval_{run_name}.json")])
         # The synthetic validation split (MoCap poses held out of training), for comparison.
-        run([sys.executable, "-m", "services.train", "eval", "--model", str(scratch), "--shards", str(root / "shards"),
-             "--split", "val", "--out", str(root / f"eval_{run_name}_synthetic.json")])
+        run([sys.executable, "-m", "services.train", "eval", "--model", str(scratch),
+             "--shards", str(root / "shards"), "--split", "val",
+             "--out", str(root / f"eval_{run_name}_synthetic.json")])
 
 
 STEPS = ("synth", "fit", "lift", "finetune", "eval", "export", "regressor")

@@ -20,7 +20,8 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="TRAIN_", extra="ignore")
 
     # Data.
-    shards: list[Path] = Field(default_factory=list, description="shard directories (or single .tar shards) to train on")
+    shards: list[Path] = Field(default_factory=list,
+                               description="shard directories (or single .tar shards) to train on")
     val_fraction: float = Field(0.05, ge=0.0, lt=1.0, description="share of MoCap poses held out")
     shuffle_buffer: int = Field(2000, ge=1, description="samples in the streaming shuffle buffer")
     num_workers: int = Field(2, ge=0, description="DataLoader worker processes")

@@ -153,8 +153,9 @@ class MediaPipePredictor:
     baseline runs offline; 2 ("heavy") is fetched from storage.googleapis.com
     on first use. Where it finds no person, it answers all 14 joints at the
     crop centre (so the crop is scored, not skipped) and counts the miss in
-    ``no_detection``. T = 1; poses_3d are zeros (BlazePose's world landmarks are not the model's camera frame, and
-    no 3D answer is evaluated on real photos), scores 1, class_ids -1.
+    ``no_detection``. T = 1; poses_3d are zeros (BlazePose's world landmarks
+    are not the model's camera frame, and no 3D answer is evaluated on real
+    photos), scores 1, class_ids -1.
     """
 
     def __init__(self, model_complexity: int = 1) -> None:
