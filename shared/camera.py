@@ -194,3 +194,37 @@ def roll_view(pose_2d: np.ndarray, pose_3d: np.ndarray, roll_deg: float,
     rolled_3d = np.asarray(pose_3d, np.float64).copy()
     rolled_3d[:, :2] = rolled_3d[:, :2] @ rot.T
     return apply_affine(np.asarray(pose_2d, np.float64), affine), rolled_3d, affine
+
+
+def weak_perspective_fit(poses_3d: np.ndarray, poses_2d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The scaled orthographic camera that best maps each 3D pose onto its 2D pose.
+
+    poses_3d: (..., 14, 3) mm, camera frame; poses_2d: (..., 14, 2) px.
+    Returns (scale (...,) px per mm, offset (..., 2) px), the least-squares
+    solution of ``scale * X[:, :2] + offset = u`` over the joints (closed
+    form: the centred 2D pose regressed on the centred x, y of the 3D pose).
+    """
+    xy = np.asarray(poses_3d, np.float64)[..., :2]
+    uv = np.asarray(poses_2d, np.float64)
+    if xy.shape[-2:] != (NUM_JOINTS, 2) or uv.shape != xy.shape:
+        raise ShapeError("poses_3d/poses_2d", ((NUM_JOINTS, 3), (NUM_JOINTS, 2)), (poses_3d.shape, poses_2d.shape))
+    xy_mean, uv_mean = xy.mean(axis=-2), uv.mean(axis=-2)
+    xc, uc = xy - xy_mean[..., None, :], uv - uv_mean[..., None, :]
+    scale = (xc * uc).sum(axis=(-2, -1)) / np.maximum((xc * xc).sum(axis=(-2, -1)), 1e-12)
+    return scale, uv_mean - scale[..., None] * xy_mean
+
+
+def place_on_image(poses_3d: np.ndarray, poses_2d: np.ndarray, scale: np.ndarray, offset: np.ndarray
+                   ) -> np.ndarray:
+    """Move 3D poses across the image plane onto 2D joints, keeping their depths.
+
+    poses_3d: (..., 14, 3) mm, camera frame, torso-centred; poses_2d:
+    (..., 14, 2) px; scale (...,) px per mm and offset (..., 2) px: each
+    pose's weak-perspective camera (``weak_perspective_fit``). Each joint's
+    x, y become ``(u - offset) / scale``, its z stays, and the result is
+    re-centred on its torso centre. Returns (..., 14, 3) mm.
+    """
+    out = np.array(poses_3d, np.float64, copy=True)
+    uv, offset, scale = np.asarray(poses_2d, np.float64), np.asarray(offset), np.asarray(scale)
+    out[..., :2] = (uv - offset[..., None, :]) / scale[..., None, None]
+    return out - torso_centre(out)[..., None, :]

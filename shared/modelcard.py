@@ -34,7 +34,7 @@ INPUT_NAME = "image"
 INPUT_SHAPE = [None, 3, CROP_SIZE, CROP_SIZE]
 OUTPUT_NAMES = ["scores", "class_ids", "poses_3d", "poses_2d"]
 MAX_TOP_K = 50
-HEADS = ("classifier", "regressor")
+HEADS = ("classifier", "regressor", "hybrid")
 UNITS = {"pose_3d": "mm, camera frame, torso-centred", "pose_2d": "px, 220x220 normalisation box"}
 REQUIRED = ("id", "version", "created", "architecture", "head", "num_classes", "top_k", "input", "joints",
             "outputs", "units", "training", "metrics", "onnx_sha256")
@@ -43,8 +43,8 @@ _ORT_TYPES = {"scores": "tensor(float)", "class_ids": "tensor(int64)", "poses_3d
 
 
 def expected_top_k(head: str, num_classes: int) -> int:
-    """T of the contract: min(50, K) for a classifier, 1 for the regressor."""
-    return min(MAX_TOP_K, num_classes) if head == "classifier" else 1
+    """T of the contract: min(50, K) for a classifier or hybrid, 1 for the regressor."""
+    return 1 if head == "regressor" else min(MAX_TOP_K, num_classes)
 
 
 def _fail(model_dir: Path, field: str, problem: str) -> ModelCardError:

@@ -108,7 +108,7 @@ RUNS = ("train", "finetune")
 def card_metrics(root: Path, run_name: str) -> Path:
     """A run's real-photo and synthetic results merged into one file for the card (empty evaluations dropped)."""
     merged = {}
-    for name in (f"eval_{run_name}.json", f"eval_{run_name}_synthetic.json"):
+    for name in (f"eval_{run_name}.json", f"eval_{run_name}_classes.json", f"eval_{run_name}_synthetic.json"):
         if (root / name).exists():
             results = json.loads((root / name).read_text())["results"]
             merged.update({k: v for k, v in results.items() if v.get("samples", 0) > 0})
@@ -117,9 +117,12 @@ def card_metrics(root: Path, run_name: str) -> Path:
     return path
 
 
-def export(cfg: dict, root: Path, out: Path, run_name: str) -> None:
+def export(cfg: dict, root: Path, out: Path, run_name: str, refine: bool = True) -> None:
+    """Export a run to ``out``; ``refine=False``: a hybrid run's class means alone (id suffix -class-means)."""
+    model_id = cfg["model_ids"][run_name] + ("" if refine else "-class-means")
     run([sys.executable, "-m", "services.train", "export", "--checkpoint", str(root / run_name),
-         "--out", str(out), "--model-id", cfg["model_ids"][run_name], "--metrics", str(card_metrics(root, run_name))])
+         "--out", str(out), "--model-id", model_id, "--metrics", str(card_metrics(root, run_name)),
+         *([] if refine else ["--no-refine"])])
     # The card names the commands that reproduce this model, beside the training command it records.
     card_path = out / "model.json"
     card = json.loads(card_path.read_text())
@@ -140,6 +143,12 @@ def evaluate(cfg: dict, root: Path) -> None:
              "--shards", str(root / "shards"), "--lsp", str(data / "lspet"),
              "--include-ids", str(REPO / cfg["synthesis"]["exclude_ids"]),
              "--out", str(root / f"eval_{run_name}.json")])
+        if cfg["fit"]["head"] == "hybrid":
+            # The same network answering with its class means alone: what the 2D branch adds.
+            export(cfg, root, root / f"model_{run_name}_classes", run_name, refine=False)
+            run([sys.executable, "-m", "services.train", "eval", "--model", str(root / f"model_{run_name}_classes"),
+                 "--lsp", str(data / "lspet"), "--include-ids", str(REPO / cfg["synthesis"]["exclude_ids"]),
+                 "--out", str(root / f"eval_{run_name}_classes.json")])
         # The synthetic validation split (MoCap poses held out of training), for comparison.
         run([sys.executable, "-m", "services.train", "eval", "--model", str(scratch),
              "--shards", str(root / "shards"), "--split", "val",

@@ -68,6 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_exp.add_argument("--checkpoint", type=Path, required=True, help="a checkpoint.pt (or its run directory)")
     p_exp.add_argument("--out", type=Path, required=True, help="model directory to write")
     p_exp.add_argument("--metrics", type=Path, help="eval results JSON to put in the card")
+    p_exp.add_argument("--no-refine", dest="refine", action="store_false",
+                       help="hybrid head: serve the class means, not the 2D branch (for comparison)")
     _add_settings_options(p_exp, ("model_id",))
 
     p_lift = sub.add_parser("lift", help="real 2D-annotated photos -> training shards of a run's pose classes")
@@ -129,7 +131,7 @@ def _run(name: str, args: dict, command: str) -> int:
 
     metrics = read_metrics(args["metrics"]) if args.get("metrics") else None
     card = export_model(args["checkpoint"], args["out"], metrics=metrics,
-                        model_id=args.get("model_id", Settings().model_id))
+                        model_id=args.get("model_id", Settings().model_id), refine=args.get("refine", True))
     print(json.dumps({k: card[k] for k in ("id", "version", "architecture", "head", "num_classes", "top_k")}))
     return 0
 

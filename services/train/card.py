@@ -17,11 +17,12 @@ from services.train.models import IMAGE_MEAN, IMAGE_STD, POSE_3D_RANGE_M
 
 
 def build_card(ckpt: dict, onnx_path: Path, metrics: dict | None = None,
-               model_id: str | None = None, created: dt.datetime | None = None) -> dict:
+               model_id: str | None = None, created: dt.datetime | None = None, refine: bool = True) -> dict:
     """The card of ``onnx_path``, exported from the checkpoint dict ``ckpt``.
 
     T (``top_k``) is the contract's: min(50, K), or 1 for the regressor.
-    ``metrics`` defaults to the checkpoint's last validation.
+    ``metrics`` defaults to the checkpoint's last validation. ``refine``:
+    whether a hybrid graph serves its 2D branch (``models.ExportGraph``).
     The version is the first 12 hex digits of the ONNX file's sha256, so two
     different graphs never share one.
     """
@@ -55,6 +56,11 @@ def build_card(ckpt: dict, onnx_path: Path, metrics: dict | None = None,
         "metrics": metrics if metrics is not None else {"validation": ckpt.get("val", {})},
         "onnx_sha256": sha,
     }
+    if head == "hybrid":
+        card["answer"] = {
+            "pose_2d": "the 2D joint branch, the same for every hypothesis" if refine else "the class mean",
+            "pose_3d": ("the class mean moved across the image plane onto pose_2d at the class's "
+                        "weak-perspective scale; depths from the class") if refine else "the class mean"}
     if head == "regressor":
         card["regression"] = {"pose_3d": f"metres / {POSE_3D_RANGE_M}", "pose_2d": f"(u / {CROP_SIZE}) * 2 - 1"}
     return card

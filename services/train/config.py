@@ -13,7 +13,7 @@ from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 Arch = Literal["alexnet", "compact"]
-Head = Literal["classifier", "regressor"]
+Head = Literal["classifier", "regressor", "hybrid"]
 
 
 class Settings(BaseSettings):
@@ -52,6 +52,9 @@ class Settings(BaseSettings):
                              "(the classes are fitted on poses rolled the same way)")
     tilt_deg: float = Field(0.0, ge=0.0, le=180.0, description="the other samples' camera tilts by up to this, degrees")
 
+    pose_2d_weight: float = Field(10.0, ge=0.0, description="hybrid head: weight of the 2D branch's L1 loss "
+                                  "(px / 220, summed over u and v, mean over the visible joints) beside the "
+                                  "cross-entropy")
     soft_label_px: float = Field(0.0, ge=0.0, description="lifted real photos train toward softmax(-2D fit / this) "
                                  "over the classes (px); 0: their one best class")
 

@@ -27,6 +27,7 @@ from services.train.fit import graph_from_checkpoint, load_checkpoint
 
 OPSET = 17
 PARITY_ATOL = 1e-4
+POSE_RTOL, POSE_ATOL = 1e-4, 1e-2
 
 
 def export_onnx(graph: torch.nn.Module, path: str | os.PathLike) -> None:
@@ -49,8 +50,9 @@ def check_parity(graph: torch.nn.Module, onnx_path: str | os.PathLike, batch: in
                  atol: float = PARITY_ATOL) -> float:
     """Run torch and onnxruntime on one random batch; returns the largest score difference.
 
-    Raises ModelCardError when the scores differ by more than ``atol`` or the
-    top-k class ids differ.
+    Raises ModelCardError when the scores differ by more than ``atol``, the
+    top-k class ids differ, or the poses differ by more than ``POSE_RTOL``
+    relative (plus ``POSE_ATOL`` mm or px).
     """
     import onnxruntime as ort
 
@@ -60,20 +62,24 @@ def check_parity(graph: torch.nn.Module, onnx_path: str | os.PathLike, batch: in
     session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
     got = session.run(list(OUTPUT_NAMES), {INPUT_NAME: x})
     diff = float(np.abs(got[0] - want[0]).max())
-    if diff > atol or not np.array_equal(got[1], want[1]):
+    poses_agree = all(np.allclose(g, w, rtol=POSE_RTOL, atol=POSE_ATOL) for g, w in zip(got[2:], want[2:]))
+    if diff > atol or not np.array_equal(got[1], want[1]) or not poses_agree:
         raise ModelCardError(f"{onnx_path}: onnxruntime and torch disagree (max score difference {diff:.2e})",
                              field="onnx")
     return diff
 
 
 def export_model(checkpoint: str | os.PathLike, out_dir: str | os.PathLike, metrics: dict | None = None,
-                 model_id: str | None = None) -> dict:
-    """Export a checkpoint into ``out_dir`` (model.onnx, model.json); returns the validated card."""
+                 model_id: str | None = None, refine: bool = True) -> dict:
+    """Export a checkpoint into ``out_dir`` (model.onnx, model.json); returns the validated card.
+
+    ``refine=False`` serves a hybrid model's class means instead of its 2D branch (for comparison).
+    """
     ckpt = load_checkpoint(checkpoint)
-    graph, _ = graph_from_checkpoint(ckpt, MAX_TOP_K)
+    graph, _ = graph_from_checkpoint(ckpt, MAX_TOP_K, refine)
     out_dir = Path(out_dir)
     onnx_path = out_dir / ONNX_NAME
     export_onnx(graph, onnx_path)
     check_parity(graph, onnx_path)
-    write_json_atomic(out_dir / CARD_NAME, build_card(ckpt, onnx_path, metrics, model_id))
+    write_json_atomic(out_dir / CARD_NAME, build_card(ckpt, onnx_path, metrics, model_id, refine=refine))
     return load_model_card(out_dir)

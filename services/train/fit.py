@@ -3,7 +3,7 @@
 ``fit(settings)`` trains one run in ``settings.run_dir``:
 
 1. reads the training-split labels and fits the K pose classes
-   (``services.train.classes``; classifier only) and the mean pose (baseline);
+   (``services.train.classes``; class heads only) and the mean pose (baseline);
 2. trains with AdamW, a linear warm-up and a cosine decay over
    ``decay_steps`` (independent of ``max_steps``, so that stopping early and
    resuming does not change the schedule);
@@ -40,7 +40,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from shared.camera import roll_view
+from shared.camera import CROP_SIZE, roll_view
 from shared.clustering import PoseClasses
 from shared.errors import DataSourceError, InvalidInputError
 from shared.modelcard import MAX_TOP_K
@@ -50,7 +50,8 @@ from services.train.config import Settings
 from services.train.data import (Augment, LabelSet, ShardStream, draw_rolls, make_loader, read_labels,
                                  resolve_shards)
 from services.train.evaluate import TorchPredictor, evaluate_batches
-from services.train.models import ExportGraph, PoseNet, build_model, encode_regression_targets
+from services.train.models import (CLASS_HEADS, ExportGraph, PoseNet, build_model, encode_regression_targets,
+                                   split_hybrid)
 
 CHECKPOINT_NAME = "checkpoint.pt"
 METRICS_NAME = "metrics.jsonl"
@@ -157,13 +158,14 @@ def model_from_checkpoint(ckpt: dict) -> PoseNet:
     return net.eval()
 
 
-def graph_from_checkpoint(ckpt: dict, top_k: int = MAX_TOP_K) -> tuple[ExportGraph, PoseClasses | None]:
-    """The servable graph of a checkpoint (and its classes)."""
+def graph_from_checkpoint(ckpt: dict, top_k: int = MAX_TOP_K, refine: bool = True
+                          ) -> tuple[ExportGraph, PoseClasses | None]:
+    """The servable graph of a checkpoint (and its classes); ``refine``: see ExportGraph."""
     classes = classes_from_checkpoint(ckpt)
     net = model_from_checkpoint(ckpt)
     if classes is None:
         return ExportGraph(net).eval(), None
-    graph = ExportGraph(net, torch.from_numpy(classes.means_3d), torch.from_numpy(classes.means_2d), top_k)
+    graph = ExportGraph(net, torch.from_numpy(classes.means_3d), torch.from_numpy(classes.means_2d), top_k, refine)
     return graph.eval(), classes
 
 
@@ -249,7 +251,7 @@ def _fit_classes(settings: Settings, shards: list[Path], rank: int, world: int) 
             raise DataSourceError(str(settings.shards[0]), f"no usable training sample (skipped: {errors})")
         mean = {"pose_2d": labels.poses_2d.mean(0), "pose_3d": labels.poses_3d.mean(0)}
         classes = None
-        if settings.head == "classifier":
+        if settings.head in CLASS_HEADS:
             poses_3d, poses_2d = rolled_labels(labels, augment_of(settings), settings.seed)
             pc = fit_pose_classes(poses_3d, poses_2d, settings.num_classes, settings.seed,
                                   settings.kmeans_batch_size)
@@ -260,23 +262,41 @@ def _fit_classes(settings: Settings, shards: list[Path], rank: int, world: int) 
     return payload[0]
 
 
-def batch_loss(net: nn.Module, head: str, batch: dict, device: torch.device) -> tuple[torch.Tensor, dict]:
-    """The loss of one stream batch: cross-entropy over the K classes, or the MSE of the
-    normalised 70-D regression target. Returns (loss, {"accuracy"} for a classifier)."""
+def joint_l1(pred: torch.Tensor, target: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
+    """Mean over the visible joints of |du| + |dv| in units of the 220 box side.
+
+    pred, target: (B, 14, 2) px; visible: (B, 14) bool. Returns a scalar.
+    """
+    weight = visible.to(pred.dtype)
+    per_joint = (pred - target).abs().sum(dim=-1) / CROP_SIZE
+    return (per_joint * weight).sum() / weight.sum().clamp(min=1.0)
+
+
+def batch_loss(net: nn.Module, head: str, batch: dict, device: torch.device,
+               pose_2d_weight: float = 10.0) -> tuple[torch.Tensor, dict]:
+    """The loss of one stream batch: cross-entropy over the K classes (plus, for the hybrid
+    head, ``pose_2d_weight`` times the 2D branch's ``joint_l1``), or the MSE of the normalised
+    70-D regression target. Returns (loss, {"accuracy"} for the class heads, and "joint_l1")."""
     images = batch["image"].to(device, non_blocking=True).float()
     out = net(images)
-    if head == "classifier":
+    if head in CLASS_HEADS:
+        logits, pose_2d = split_hybrid(out) if head == "hybrid" else (out, None)
         target = batch["label"].to(device)
         # Soft targets where the stream gives them (lifted photos), else the one class.
-        loss = nn.functional.cross_entropy(out, batch["target"].to(device) if "target" in batch else target)
-        return loss, {"accuracy": float((out.argmax(1) == target).float().mean())}
+        loss = nn.functional.cross_entropy(logits, batch["target"].to(device) if "target" in batch else target)
+        extra = {"accuracy": float((logits.argmax(1) == target).float().mean())}
+        if pose_2d is not None:
+            l1 = joint_l1(pose_2d, batch["pose_2d"].to(device), batch["visible"].to(device))
+            loss = loss + pose_2d_weight * l1
+            extra["joint_l1"] = float(l1.detach())
+        return loss, extra
     target = encode_regression_targets(batch["pose_3d"].to(device), batch["pose_2d"].to(device))
     return nn.functional.mse_loss(out, target), {}
 
 
 @torch.no_grad()
 def validate(net: PoseNet, classes: PoseClasses | None, loader, device: torch.device, max_batches: int,
-             top_k: int = MAX_TOP_K) -> dict:
+             top_k: int = MAX_TOP_K, pose_2d_weight: float = 10.0) -> dict:
     """Loss and pose metrics (``evaluate.Evaluation``) on at most ``max_batches`` validation batches."""
     was_training = net.training
     net.eval()
@@ -290,7 +310,7 @@ def validate(net: PoseNet, classes: PoseClasses | None, loader, device: torch.de
         for i, batch in enumerate(loader):
             if i >= max_batches:
                 return
-            losses.append(float(batch_loss(net, net.head_type, batch, device)[0]))
+            losses.append(float(batch_loss(net, net.head_type, batch, device, pose_2d_weight)[0]))
             yield batch
 
     summary = evaluate_batches(TorchPredictor(graph, device), batches(), with_classes=classes is not None)
@@ -385,7 +405,8 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
     def run_validation() -> None:
         nonlocal val
         if is_main:
-            val = validate(net, classes, val_loader, device, settings.val_batches)
+            val = validate(net, classes, val_loader, device, settings.val_batches,
+                           pose_2d_weight=settings.pose_2d_weight)
             log({"step": step, "val": val})
 
     net.train()
@@ -398,7 +419,7 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
                              generator=torch.Generator().manual_seed(settings.seed * 1000003 + epoch))
         batches_this_pass = 0
         for batch in loader:
-            loss, extra = batch_loss(model, settings.head, batch, device)
+            loss, extra = batch_loss(model, settings.head, batch, device, settings.pose_2d_weight)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()

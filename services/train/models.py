@@ -19,6 +19,16 @@ Backbones (``arch``):
 
 Heads (``head``):
 - ``classifier``: K logits over the pose classes (softmax, cross-entropy).
+- ``hybrid``: the classifier plus a 2D joint branch, beyond the paper. The
+  branch taps the backbone at three depths (``TAPS``), sums 1x1 projections
+  of them at the shallowest tap's grid (28 x 28 for ``compact``), and turns
+  two 3x3 convolutions into 14 heatmaps; a spatial softmax and the expected
+  cell centre give each joint's position in px of the 220 box (integral
+  regression, differentiable, trained with an L1 loss on the visible
+  joints). The output is K logits followed by the 28 numbers of the 2D pose.
+  Why: a class mean is a coarse answer (the nearest of K=1000 classes lies
+  27.5 px from a held-out LSPET pose on average), while the branch learns
+  the 2D pose from the real photos' own annotations.
 - ``regressor``: the paper's holistic baseline, 70 numbers: the 3D pose and
   the 2D pose concatenated, each normalised to about [-1, 1]
   (``encode_regression_targets``): 3D in metres divided by
@@ -29,6 +39,12 @@ Heads (``head``):
 ``ExportGraph`` wraps a trained model with what the served ONNX graph adds:
 softmax, top-k and the gather of the class-mean poses (or the regression
 de-normalisation), producing the four outputs of the model-card contract.
+For ``hybrid`` every hypothesis answers the branch's 2D pose, and its 3D pose
+is its class mean moved across the image plane onto that 2D pose at the
+class's weak-perspective scale (``shared.camera.place_on_image``; depths
+from the class): the 2D pose is what the image shows, the hypotheses differ
+in depth. ``refine=False`` serves the class means instead, as ``classifier``
+does, for comparison.
 """
 
 from __future__ import annotations
@@ -36,11 +52,13 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from shared.camera import CROP_SIZE
-from shared.skeleton import NUM_JOINTS
+from shared.camera import CROP_SIZE, weak_perspective_fit
+from shared.skeleton import NUM_JOINTS, TORSO_JOINTS
 
 ARCHS = ("alexnet", "compact")
-HEADS = ("classifier", "regressor")
+HEADS = ("classifier", "regressor", "hybrid")
+#: Heads whose answer is a set of pose classes.
+CLASS_HEADS = ("classifier", "hybrid")
 #: Per-channel RGB statistics (0..255 scale) the graph normalises with (ImageNet's).
 IMAGE_MEAN = (123.675, 116.28, 103.53)
 IMAGE_STD = (58.395, 57.12, 57.375)
@@ -48,6 +66,9 @@ IMAGE_STD = (58.395, 57.12, 57.375)
 POSE_3D_RANGE_M = 1.2
 REGRESSION_DIM = NUM_JOINTS * 3 + NUM_JOINTS * 2
 OUTPUT_NAMES = ("scores", "class_ids", "poses_3d", "poses_2d")
+#: Where the hybrid head's 2D branch taps each backbone: (index in ``features``, channels), shallow to deep.
+TAPS = {"compact": ((3, 48), (5, 96), (7, 192)), "alexnet": ((3, 96), (7, 256), (13, 256))}
+JOINT_BRANCH_WIDTH = 64
 
 
 class Normalise(nn.Module):
@@ -99,11 +120,47 @@ def _compact_features() -> tuple[nn.Module, int]:
     return features, 256
 
 
+def soft_argmax(logits: torch.Tensor, size: float = CROP_SIZE) -> torch.Tensor:
+    """Expected position under a spatial softmax.
+
+    logits: (B, J, h, w) heatmap scores over a grid of cells that tile a
+    ``size`` x ``size`` px square. Returns (B, J, 2) px (u, v): the softmax
+    weighted mean of the cell centres ((i + 0.5) * size / w).
+    """
+    b, j, h, w = logits.shape
+    prob = torch.softmax(logits.reshape(b, j, h * w), dim=-1).reshape(b, j, h, w)
+    us = (torch.arange(w, dtype=logits.dtype, device=logits.device) + 0.5) * (size / w)
+    vs = (torch.arange(h, dtype=logits.dtype, device=logits.device) + 0.5) * (size / h)
+    return torch.stack([(prob.sum(dim=2) * us).sum(dim=-1), (prob.sum(dim=3) * vs).sum(dim=-1)], dim=-1)
+
+
+class JointBranch(nn.Module):
+    """The hybrid head's 2D branch (module docstring).
+
+    forward(list of backbone maps (B, C_i, h_i, w_i), shallow first) ->
+    (B, 14, 2) px in the 220 box.
+    """
+
+    def __init__(self, channels: tuple[int, ...], width: int = JOINT_BRANCH_WIDTH) -> None:
+        super().__init__()
+        self.laterals = nn.ModuleList(nn.Conv2d(c, width, 1) for c in channels)
+        self.mix = nn.Sequential(_conv_bn(width, width), _conv_bn(width, width))
+        self.heatmaps = nn.Conv2d(width, NUM_JOINTS, 1)
+
+    def forward(self, maps: list[torch.Tensor]) -> torch.Tensor:
+        size = maps[0].shape[-2:]
+        x = self.laterals[0](maps[0])
+        for lateral, m in zip(self.laterals[1:], maps[1:]):
+            x = x + nn.functional.interpolate(lateral(m), size=size, mode="bilinear", align_corners=False)
+        return soft_argmax(self.heatmaps(self.mix(x)))
+
+
 class PoseNet(nn.Module):
-    """normalise -> backbone -> linear output layer.
+    """normalise -> backbone -> linear output layer (and, for ``hybrid``, the 2D branch).
 
     forward(image (B, 3, 220, 220) float32 RGB 0..255) -> (B, num_outputs):
-    class logits (classifier) or normalised poses (regressor).
+    class logits (classifier), normalised poses (regressor), or K logits then
+    the (14, 2) px 2D pose flattened (hybrid; ``split_hybrid``).
     """
 
     def __init__(self, arch: str, head: str, num_classes: int) -> None:
@@ -115,15 +172,31 @@ class PoseNet(nn.Module):
         self.arch, self.head_type, self.num_classes = arch, head, num_classes
         self.normalise = Normalise()
         self.features, width = _alexnet_features() if arch == "alexnet" else _compact_features()
-        self.output = nn.Linear(width, num_outputs(head, num_classes))
+        self.output = nn.Linear(width, num_classes if head in CLASS_HEADS else REGRESSION_DIM)
+        self.taps = tuple(i for i, _ in TAPS[arch]) if head == "hybrid" else ()
+        self.joints = JointBranch(tuple(c for _, c in TAPS[arch])) if head == "hybrid" else None
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
-        return self.output(self.features(self.normalise(image)))
+        x = self.normalise(image)
+        if self.joints is None:
+            return self.output(self.features(x))
+        maps = []
+        for i, layer in enumerate(self.features):
+            x = layer(x)
+            if i in self.taps:
+                maps.append(x)
+        return torch.cat([self.output(x), self.joints(maps).flatten(1)], dim=1)
 
 
 def num_outputs(head: str, num_classes: int) -> int:
-    """Width of the output layer: K for a classifier, 70 for the regressor."""
-    return num_classes if head == "classifier" else REGRESSION_DIM
+    """Width of the network's output: K (classifier), 70 (regressor), K + 28 (hybrid)."""
+    return {"classifier": num_classes, "regressor": REGRESSION_DIM, "hybrid": num_classes + NUM_JOINTS * 2}[head]
+
+
+def split_hybrid(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, K + 28) hybrid output -> (logits (B, K), pose_2d (B, 14, 2) px in the 220 box)."""
+    n2 = NUM_JOINTS * 2
+    return out[:, :-n2], out[:, -n2:].reshape(-1, NUM_JOINTS, 2)
 
 
 def build_model(arch: str, head: str = "classifier", num_classes: int = 5000) -> PoseNet:
@@ -152,28 +225,43 @@ class ExportGraph(nn.Module):
     forward(image (B, 3, 220, 220) float32 RGB 0..255) -> (scores (B, T)
     float32 softmax probabilities, sorted descending; class_ids (B, T) int64;
     poses_3d (B, T, 14, 3) mm; poses_2d (B, T, 14, 2) px in the 220 box).
-    Classifier: T = min(top_k, K) and the poses are the class means. Regressor:
-    T = 1, scores 1.0, class_ids -1, and the poses are the de-normalised output.
+    Classifier: T = min(top_k, K) and the poses are the class means. Hybrid:
+    the same classes, with the poses placed on the 2D branch's answer (module
+    docstring) unless ``refine`` is False. Regressor: T = 1, scores 1.0,
+    class_ids -1, and the poses are the de-normalised output.
     """
 
     def __init__(self, net: PoseNet, means_3d: torch.Tensor | None = None,
-                 means_2d: torch.Tensor | None = None, top_k: int = 50) -> None:
+                 means_2d: torch.Tensor | None = None, top_k: int = 50, refine: bool = True) -> None:
         super().__init__()
         self.net = net
-        self.classifier = net.head_type == "classifier"
+        self.classifier = net.head_type in CLASS_HEADS
+        self.refine = refine and net.head_type == "hybrid"
         if self.classifier:
             if means_3d is None or means_2d is None or len(means_3d) != net.num_classes:
                 raise ValueError("a classifier export needs K class-mean 3D and 2D poses")
             self.register_buffer("means_3d", means_3d.to(torch.float32).clone())
             self.register_buffer("means_2d", means_2d.to(torch.float32).clone())
+            if self.refine:
+                scale, offset = weak_perspective_fit(means_3d.numpy(), means_2d.numpy())
+                self.register_buffer("scale", torch.from_numpy(scale).to(torch.float32))
+                self.register_buffer("offset", torch.from_numpy(offset).to(torch.float32))
         self.top_k = min(top_k, net.num_classes) if self.classifier else 1
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
         out = self.net(image)
-        if self.classifier:
-            scores, class_ids = torch.topk(torch.softmax(out, dim=1), self.top_k, dim=1)
+        if not self.classifier:
+            pose_3d, pose_2d = decode_regression(out)
+            scores = torch.ones_like(out[:, :1])
+            class_ids = (torch.zeros_like(out[:, :1]) - 1.0).to(torch.int64)
+            return scores, class_ids, pose_3d.unsqueeze(1), pose_2d.unsqueeze(1)
+        logits, pose_2d = split_hybrid(out) if self.net.head_type == "hybrid" else (out, None)
+        scores, class_ids = torch.topk(torch.softmax(logits, dim=1), self.top_k, dim=1)
+        if not self.refine:
             return scores, class_ids, self.means_3d[class_ids], self.means_2d[class_ids]
-        pose_3d, pose_2d = decode_regression(out)
-        scores = torch.ones_like(out[:, :1])
-        class_ids = (torch.zeros_like(out[:, :1]) - 1.0).to(torch.int64)
-        return scores, class_ids, pose_3d.unsqueeze(1), pose_2d.unsqueeze(1)
+        poses_2d = pose_2d.unsqueeze(1).expand(-1, self.top_k, -1, -1)
+        # shared.camera.place_on_image, in torch: x, y = (u - offset) / scale, z kept, re-centred on the torso.
+        xy = (poses_2d - self.offset[class_ids].unsqueeze(2)) / self.scale[class_ids][..., None, None]
+        poses_3d = torch.cat([xy, self.means_3d[class_ids][..., 2:]], dim=-1)
+        poses_3d = poses_3d - poses_3d[:, :, list(TORSO_JOINTS)].mean(dim=2, keepdim=True)
+        return scores, class_ids, poses_3d, poses_2d.contiguous()

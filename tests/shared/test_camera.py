@@ -3,7 +3,7 @@ import pytest
 
 from shared import camera as cam
 from shared.errors import InvalidInputError, ShapeError
-from shared.skeleton import torso_centre
+from shared.skeleton import TORSO_JOINTS, torso_centre
 
 
 def _pose(seed=0):
@@ -118,3 +118,35 @@ def test_roll_view_is_a_camera_roll_and_undoes():
     np.testing.assert_allclose(b3, p3, atol=1e-9)
     with pytest.raises(ShapeError):
         cam.roll_view(p2[:5], p3, 10.0)
+
+
+def _pose_3d(seed=0):
+    pose = np.random.default_rng(seed).normal(0, 300, (14, 3))
+    return pose - pose[list(TORSO_JOINTS)].mean(axis=0)
+
+
+def test_weak_perspective_fit_recovers_an_exact_scaled_orthographic_camera():
+    from shared.camera import weak_perspective_fit
+
+    poses = np.stack([_pose_3d(0), _pose_3d(1)])
+    uv = poses[..., :2] * np.array([0.05, 0.02])[:, None, None] + np.array([[110.0, 90.0], [20.0, -5.0]])[:, None]
+    scale, offset = weak_perspective_fit(poses, uv)
+    np.testing.assert_allclose(scale, [0.05, 0.02])
+    np.testing.assert_allclose(offset, [[110.0, 90.0], [20.0, -5.0]])
+    with pytest.raises(ShapeError):
+        weak_perspective_fit(poses, uv[:, :13])
+
+
+def test_place_on_image_moves_joints_across_the_image_plane_and_keeps_depths():
+    from shared.camera import place_on_image
+
+    pose = _pose_3d(2)
+    uv = pose[:, :2] * 0.04 + 110.0
+    np.testing.assert_allclose(place_on_image(pose, uv, 0.04, np.array([110.0, 110.0])), pose, atol=1e-9)
+    moved = uv.copy()
+    moved[0] += [4.0, -2.0]  # the right ankle (not a torso joint) 4 px right and 2 px up
+    out = place_on_image(pose, moved, 0.04, np.array([110.0, 110.0]))
+    want = pose.copy()
+    want[0, :2] += [100.0, -50.0]  # px / (0.04 px per mm)
+    np.testing.assert_allclose(out, want, atol=1e-9)
+    np.testing.assert_allclose(out[list(TORSO_JOINTS)].mean(axis=0), 0.0, atol=1e-9)

@@ -20,8 +20,8 @@ def _graph(arch, head, k=7, seed=0):
     return ExportGraph(net, torch.randn(k, 14, 3) * 300, torch.rand(k, 14, 2) * 220, top_k=50)
 
 
-@pytest.mark.parametrize("arch,head", [("compact", "classifier"), ("compact", "regressor"),
-                                       ("alexnet", "classifier"), ("alexnet", "regressor")])
+@pytest.mark.parametrize("arch,head", [("compact", "classifier"), ("compact", "regressor"), ("compact", "hybrid"),
+                                       ("alexnet", "classifier"), ("alexnet", "regressor"), ("alexnet", "hybrid")])
 def test_onnx_and_torch_agree(tmp_path, arch, head):
     graph = _graph(arch, head).eval()
     export_onnx(graph, tmp_path / "model.onnx")
@@ -31,7 +31,7 @@ def test_onnx_and_torch_agree(tmp_path, arch, head):
     got = session.run(None, {"image": x})
     with torch.no_grad():
         want = [t.numpy() for t in graph(torch.from_numpy(x))]
-    t = 7 if head == "classifier" else 1
+    t = 1 if head == "regressor" else 7
     assert [g.shape for g in got] == [(3, t), (3, t), (3, t, 14, 3), (3, t, 14, 2)]
     np.testing.assert_allclose(got[0], want[0], atol=1e-4)
     np.testing.assert_array_equal(got[1], want[1])

@@ -126,3 +126,34 @@ def test_one_hot_soft_targets_train_exactly_like_hard_labels(toy_shards, tmp_pat
     a, b = load_checkpoint(tmp_path / "hard")["model"], load_checkpoint(tmp_path / "soft")["model"]
     for name in a:
         torch.testing.assert_close(b[name], a[name], rtol=1e-5, atol=1e-6, msg=name)
+
+
+def test_joint_l1_known_answer_counts_the_visible_joints_only():
+    from services.train.fit import joint_l1
+
+    target = torch.zeros(1, 14, 2)
+    pred = torch.zeros(1, 14, 2)
+    pred[0, 0] = torch.tensor([22.0, -11.0])  # |du| + |dv| = 33 px = 0.15 of the box
+    pred[0, 1] = torch.tensor([220.0, 220.0])  # invisible: not counted
+    visible = torch.ones(1, 14, dtype=torch.bool)
+    visible[0, 1] = False
+    assert float(joint_l1(pred, target, visible)) == pytest.approx(0.15 / 13)
+    assert float(joint_l1(pred, target, torch.zeros(1, 14, dtype=torch.bool))) == 0.0
+
+
+def test_hybrid_run_trains_its_2d_branch_and_exports_both_answers(toy_shards, tmp_path):
+    from services.train.export import export_model
+
+    result = fit(toy_settings(toy_shards, tmp_path / "hybrid", head="hybrid", max_steps=24))
+    steps = [r for r in _logged(tmp_path / "hybrid") if "joint_l1" in r]
+    assert len(steps) == 12 and all(0.0 < r["joint_l1"] < 2.0 for r in steps)
+    assert sum(r["joint_l1"] for r in steps[-3:]) < sum(r["joint_l1"] for r in steps[:3])
+    val = result.val
+    assert val["class_accuracy"]["top1"] > 1.0 / TOY_CLASSES
+    # Every hypothesis answers the one 2D pose, so the best of k is the top one.
+    assert val["pose_2d_px"]["oracle"]["all"] == pytest.approx(val["pose_2d_px"]["top1"]["all"])
+    refined = export_model(result.checkpoint, tmp_path / "refined")
+    classes = export_model(result.checkpoint, tmp_path / "classes", refine=False)
+    assert refined["head"] == classes["head"] == "hybrid" and refined["top_k"] == TOY_CLASSES
+    assert "branch" in refined["answer"]["pose_2d"] and classes["answer"]["pose_2d"] == "the class mean"
+    assert refined["version"] != classes["version"]

@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 import torch
 
@@ -9,7 +10,8 @@ from services.train import models
 def test_output_width_of_every_model(arch, head):
     net = models.build_model(arch, head, num_classes=9).eval()
     out = net(torch.rand(2, 3, 220, 220) * 255)
-    assert out.shape == (2, 9 if head == "classifier" else models.REGRESSION_DIM)
+    assert out.shape == (2, models.num_outputs(head, 9))
+    assert out.shape[1] == {"classifier": 9, "regressor": 70, "hybrid": 9 + 28}[head]
     assert torch.isfinite(out).all()
 
 
@@ -57,3 +59,54 @@ def test_export_graph_sorts_scores_and_gathers_class_means():
     assert ids.dtype == torch.int64 and p3.shape == (3, 6, 14, 3) and p2.shape == (3, 6, 14, 2)
     torch.testing.assert_close(p3[:, :, 0, 0], ids.float())
     torch.testing.assert_close(p2[:, :, 5, 1], ids.float() * 10)
+
+
+def test_soft_argmax_of_a_peak_is_its_cell_centre_and_of_a_flat_map_the_middle():
+    logits = torch.zeros(1, 2, 4, 5)
+    logits[0, 0, 1, 3] = 100.0  # row 1, column 3 of a 4 x 5 grid over 220 px
+    uv = models.soft_argmax(logits)
+    assert uv.shape == (1, 2, 2)
+    assert uv[0, 0].tolist() == pytest.approx([3.5 * 220 / 5, 1.5 * 220 / 4])
+    assert uv[0, 1].tolist() == pytest.approx([110.0, 110.0])  # uniform: the mean of the centres
+
+
+def test_hybrid_output_splits_into_logits_and_a_2d_pose_inside_the_box():
+    net = models.build_model("compact", "hybrid", 9).eval()
+    logits, pose_2d = models.split_hybrid(net(torch.rand(2, 3, 220, 220) * 255))
+    assert logits.shape == (2, 9) and pose_2d.shape == (2, 14, 2)
+    assert ((pose_2d > 0) & (pose_2d < 220)).all()  # an expectation over cell centres
+
+
+def _hybrid_graph(refine, k=6):
+    torch.manual_seed(0)
+    net = models.build_model("compact", "hybrid", k).eval()
+    means_3d = torch.randn(k, 14, 3) * 300
+    means_2d = means_3d[..., :2] * 0.1 + 110 + torch.randn(k, 14, 2)
+    return net, means_3d, means_2d, models.ExportGraph(net, means_3d, means_2d, top_k=4, refine=refine).eval()
+
+
+def test_hybrid_graph_places_every_class_mean_on_the_branch_2d_pose():
+    from shared.camera import place_on_image, weak_perspective_fit
+
+    net, means_3d, means_2d, graph = _hybrid_graph(refine=True)
+    x = torch.rand(3, 3, 220, 220) * 255
+    with torch.no_grad():
+        scores, ids, p3, p2 = graph(x)
+        _, branch = models.split_hybrid(net(x))
+    assert p3.shape == (3, 4, 14, 3) and p2.shape == (3, 4, 14, 2)
+    torch.testing.assert_close(p2, branch.unsqueeze(1).expand(-1, 4, -1, -1))  # one 2D answer, T times
+    # Against the numpy reference, hypothesis by hypothesis.
+    scale, offset = weak_perspective_fit(means_3d.numpy(), means_2d.numpy())
+    c = ids.numpy()
+    want = place_on_image(means_3d.numpy()[c], p2.numpy(), scale[c], offset[c])
+    np.testing.assert_allclose(p3.numpy(), want, rtol=1e-4, atol=1e-2)
+    np.testing.assert_allclose(p3[..., 2].numpy(), want[..., 2], atol=1e-3)  # depths: the class means
+    assert (scores[:, :-1] >= scores[:, 1:]).all()
+
+
+def test_hybrid_graph_without_refinement_serves_the_class_means():
+    _, means_3d, means_2d, graph = _hybrid_graph(refine=False)
+    with torch.no_grad():
+        _, ids, p3, p2 = graph(torch.rand(2, 3, 220, 220) * 255)
+    torch.testing.assert_close(p3, means_3d[ids])
+    torch.testing.assert_close(p2, means_2d[ids])
