@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.errors import InvalidInputError, ShapeError
-from shared.skeleton import EVAL_JOINTS, NUM_JOINTS
+from shared.skeleton import EVAL_JOINTS, NUM_JOINTS, flip_joints
 
 POSE_DIM = NUM_JOINTS * 3
 
@@ -119,6 +119,19 @@ def build_classes(poses_3d: np.ndarray, poses_2d: np.ndarray, centres: np.ndarra
     means_2d, _ = class_means(poses_2d, labels, len(centres))
     kept = counts > 0
     return PoseClasses(means_3d[kept].astype(np.float32), means_2d[kept].astype(np.float32), counts[kept])
+
+
+def mirror_classes(means_3d: np.ndarray) -> np.ndarray:
+    """The class of each class's left/right mirror image.
+
+    means_3d: (K, 14, 3) mm, the class-mean camera-frame 3D poses. The mirror
+    of a pose negates x and swaps the left and right joints; its class is the
+    one whose mean is nearest to the mirrored mean. Returns (K,) int64 in
+    [0, K) (a class that is its own mirror maps to itself).
+    """
+    mirrored = np.array(means_3d, np.float64, copy=True)
+    mirrored[..., 0] = -mirrored[..., 0]
+    return assign_nearest(flatten_poses(flip_joints(mirrored, axis=-2)), flatten_poses(np.asarray(means_3d)))
 
 
 def assign_classes(poses_3d: np.ndarray, classes: PoseClasses) -> np.ndarray:

@@ -70,6 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_exp.add_argument("--metrics", type=Path, help="eval results JSON to put in the card")
     p_exp.add_argument("--no-refine", dest="refine", action="store_false",
                        help="hybrid head: serve the class means, not the 2D branch (for comparison)")
+    p_exp.add_argument("--flip-test", dest="flip", action="store_true",
+                       help="class heads: also run on the mirrored image and average (twice the compute)")
     _add_settings_options(p_exp, ("model_id",))
 
     p_lift = sub.add_parser("lift", help="real 2D-annotated photos -> training shards of a run's pose classes")
@@ -131,7 +133,8 @@ def _run(name: str, args: dict, command: str) -> int:
 
     metrics = read_metrics(args["metrics"]) if args.get("metrics") else None
     card = export_model(args["checkpoint"], args["out"], metrics=metrics,
-                        model_id=args.get("model_id", Settings().model_id), refine=args.get("refine", True))
+                        model_id=args.get("model_id", Settings().model_id), refine=args.get("refine", True),
+                        flip=args.get("flip", False))
     print(json.dumps({k: card[k] for k in ("id", "version", "architecture", "head", "num_classes", "top_k")}))
     return 0
 

@@ -70,16 +70,18 @@ def check_parity(graph: torch.nn.Module, onnx_path: str | os.PathLike, batch: in
 
 
 def export_model(checkpoint: str | os.PathLike, out_dir: str | os.PathLike, metrics: dict | None = None,
-                 model_id: str | None = None, refine: bool = True) -> dict:
+                 model_id: str | None = None, refine: bool = True, flip: bool = False) -> dict:
     """Export a checkpoint into ``out_dir`` (model.onnx, model.json); returns the validated card.
 
-    ``refine=False`` serves a hybrid model's class means instead of its 2D branch (for comparison).
+    ``refine=False`` serves a hybrid model's class means instead of its 2D branch (for comparison);
+    ``flip=True`` adds the test-time flip (``models.ExportGraph``).
     """
     ckpt = load_checkpoint(checkpoint)
-    graph, _ = graph_from_checkpoint(ckpt, MAX_TOP_K, refine)
+    graph, _ = graph_from_checkpoint(ckpt, MAX_TOP_K, refine, flip)
     out_dir = Path(out_dir)
     onnx_path = out_dir / ONNX_NAME
     export_onnx(graph, onnx_path)
     check_parity(graph, onnx_path)
-    write_json_atomic(out_dir / CARD_NAME, build_card(ckpt, onnx_path, metrics, model_id, refine=refine))
+    write_json_atomic(out_dir / CARD_NAME, build_card(ckpt, onnx_path, metrics, model_id, refine=refine,
+                                                          flip=flip))
     return load_model_card(out_dir)

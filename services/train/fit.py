@@ -158,14 +158,15 @@ def model_from_checkpoint(ckpt: dict) -> PoseNet:
     return net.eval()
 
 
-def graph_from_checkpoint(ckpt: dict, top_k: int = MAX_TOP_K, refine: bool = True
+def graph_from_checkpoint(ckpt: dict, top_k: int = MAX_TOP_K, refine: bool = True, flip: bool = False
                           ) -> tuple[ExportGraph, PoseClasses | None]:
-    """The servable graph of a checkpoint (and its classes); ``refine``: see ExportGraph."""
+    """The servable graph of a checkpoint (and its classes); ``refine``, ``flip``: see ExportGraph."""
     classes = classes_from_checkpoint(ckpt)
     net = model_from_checkpoint(ckpt)
     if classes is None:
-        return ExportGraph(net).eval(), None
-    graph = ExportGraph(net, torch.from_numpy(classes.means_3d), torch.from_numpy(classes.means_2d), top_k, refine)
+        return ExportGraph(net, flip=flip).eval(), None
+    graph = ExportGraph(net, torch.from_numpy(classes.means_3d), torch.from_numpy(classes.means_2d), top_k, refine,
+                        flip)
     return graph.eval(), classes
 
 

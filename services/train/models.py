@@ -44,7 +44,10 @@ is its class mean moved across the image plane onto that 2D pose at the
 class's weak-perspective scale (``shared.camera.place_on_image``; depths
 from the class): the 2D pose is what the image shows, the hypotheses differ
 in depth. ``refine=False`` serves the class means instead, as ``classifier``
-does, for comparison.
+does, for comparison. ``flip=True`` (class heads) also runs the network on
+the mirrored image and averages: the class probabilities with those of each
+class's mirror (``shared.clustering.mirror_classes``), and the hybrid 2D pose
+with the mirrored image's, mirrored back (test-time flip; twice the compute).
 """
 
 from __future__ import annotations
@@ -53,7 +56,8 @@ import torch
 from torch import nn
 
 from shared.camera import CROP_SIZE, weak_perspective_fit
-from shared.skeleton import NUM_JOINTS, TORSO_JOINTS
+from shared.clustering import mirror_classes
+from shared.skeleton import FLIP_PERM, NUM_JOINTS, TORSO_JOINTS
 
 ARCHS = ("alexnet", "compact")
 HEADS = ("classifier", "regressor", "hybrid")
@@ -228,15 +232,23 @@ class ExportGraph(nn.Module):
     Classifier: T = min(top_k, K) and the poses are the class means. Hybrid:
     the same classes, with the poses placed on the 2D branch's answer (module
     docstring) unless ``refine`` is False. Regressor: T = 1, scores 1.0,
-    class_ids -1, and the poses are the de-normalised output.
+    class_ids -1, and the poses are the de-normalised output. ``flip``: the
+    test-time flip of the module docstring (class heads only).
     """
 
     def __init__(self, net: PoseNet, means_3d: torch.Tensor | None = None,
-                 means_2d: torch.Tensor | None = None, top_k: int = 50, refine: bool = True) -> None:
+                 means_2d: torch.Tensor | None = None, top_k: int = 50, refine: bool = True,
+                 flip: bool = False) -> None:
         super().__init__()
         self.net = net
         self.classifier = net.head_type in CLASS_HEADS
         self.refine = refine and net.head_type == "hybrid"
+        if flip and not self.classifier:
+            raise ValueError("the test-time flip needs a class head")
+        self.flip = flip
+        if flip:
+            self.register_buffer("mirror", torch.from_numpy(mirror_classes(means_3d.numpy())))
+            self.register_buffer("flip_perm", torch.as_tensor(FLIP_PERM, dtype=torch.int64))
         if self.classifier:
             if means_3d is None or means_2d is None or len(means_3d) != net.num_classes:
                 raise ValueError("a classifier export needs K class-mean 3D and 2D poses")
@@ -256,7 +268,16 @@ class ExportGraph(nn.Module):
             class_ids = (torch.zeros_like(out[:, :1]) - 1.0).to(torch.int64)
             return scores, class_ids, pose_3d.unsqueeze(1), pose_2d.unsqueeze(1)
         logits, pose_2d = split_hybrid(out) if self.net.head_type == "hybrid" else (out, None)
-        scores, class_ids = torch.topk(torch.softmax(logits, dim=1), self.top_k, dim=1)
+        probs = torch.softmax(logits, dim=1)
+        if self.flip:
+            out_m = self.net(torch.flip(image, dims=[3]))
+            logits_m, pose_2d_m = split_hybrid(out_m) if pose_2d is not None else (out_m, None)
+            # P(class k | image) from the mirror: P(mirror of k | mirrored image).
+            probs = 0.5 * (probs + torch.softmax(logits_m, dim=1)[:, self.mirror])
+            if pose_2d is not None:  # back to the image: u -> 219 - u (shared.sources.mirror_pose), sides swap
+                back = pose_2d_m[:, self.flip_perm] * torch.tensor([-1.0, 1.0]) + torch.tensor([CROP_SIZE - 1.0, 0.0])
+                pose_2d = 0.5 * (pose_2d + back)
+        scores, class_ids = torch.topk(probs, self.top_k, dim=1)
         if not self.refine:
             return scores, class_ids, self.means_3d[class_ids], self.means_2d[class_ids]
         poses_2d = pose_2d.unsqueeze(1).expand(-1, self.top_k, -1, -1)

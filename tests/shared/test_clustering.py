@@ -96,3 +96,15 @@ def test_soft_class_targets_known_answer():
                                [0.0, 3 * np.sqrt(2), 30 * np.sqrt(2)], rtol=1e-6)
     with pytest.raises(InvalidInputError):
         clustering.soft_class_targets(np.zeros((14, 2)), np.ones(14, bool), classes, temperature_px=0.0)
+
+
+def test_mirror_classes_pairs_a_class_with_its_mirror_image():
+    from shared.clustering import mirror_classes
+    from shared.skeleton import flip_joints
+
+    rng = np.random.default_rng(5)
+    a = rng.normal(0, 300, (14, 3))
+    mirror_a = flip_joints(a * np.array([-1.0, 1.0, 1.0]), axis=-2)
+    symmetric = (a + mirror_a) / 2  # its own mirror
+    means_3d = np.stack([a, symmetric, mirror_a + rng.normal(0, 5, (14, 3))]).astype(np.float32)
+    assert mirror_classes(means_3d).tolist() == [2, 1, 0]

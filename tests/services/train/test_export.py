@@ -12,18 +12,20 @@ from shared.modelcard import OUTPUT_NAMES, load_model_card
 from shared.skeleton import JOINTS
 
 
-def _graph(arch, head, k=7, seed=0):
+def _graph(arch, head, k=7, seed=0, flip=False):
     torch.manual_seed(seed)
     net = build_model(arch, head, k).eval()
     if head == "regressor":
         return ExportGraph(net)
-    return ExportGraph(net, torch.randn(k, 14, 3) * 300, torch.rand(k, 14, 2) * 220, top_k=50)
+    return ExportGraph(net, torch.randn(k, 14, 3) * 300, torch.rand(k, 14, 2) * 220, top_k=50, flip=flip)
 
 
-@pytest.mark.parametrize("arch,head", [("compact", "classifier"), ("compact", "regressor"), ("compact", "hybrid"),
-                                       ("alexnet", "classifier"), ("alexnet", "regressor"), ("alexnet", "hybrid")])
-def test_onnx_and_torch_agree(tmp_path, arch, head):
-    graph = _graph(arch, head).eval()
+@pytest.mark.parametrize("arch,head,flip", [
+    ("compact", "classifier", False), ("compact", "regressor", False), ("compact", "hybrid", False),
+    ("alexnet", "classifier", False), ("alexnet", "regressor", False), ("alexnet", "hybrid", False),
+    ("compact", "classifier", True), ("compact", "hybrid", True)])
+def test_onnx_and_torch_agree(tmp_path, arch, head, flip):
+    graph = _graph(arch, head, flip=flip).eval()
     export_onnx(graph, tmp_path / "model.onnx")
     session = ort.InferenceSession(str(tmp_path / "model.onnx"), providers=["CPUExecutionProvider"])
     assert [o.name for o in session.get_outputs()] == list(OUTPUT_NAMES)

@@ -157,3 +157,5 @@ def test_hybrid_run_trains_its_2d_branch_and_exports_both_answers(toy_shards, tm
     assert refined["head"] == classes["head"] == "hybrid" and refined["top_k"] == TOY_CLASSES
     assert "branch" in refined["answer"]["pose_2d"] and classes["answer"]["pose_2d"] == "the class mean"
     assert refined["version"] != classes["version"]
+    flipped = export_model(result.checkpoint, tmp_path / "flipped", flip=True)
+    assert flipped["test_time_flip"] and not refined["test_time_flip"]

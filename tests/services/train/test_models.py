@@ -110,3 +110,30 @@ def test_hybrid_graph_without_refinement_serves_the_class_means():
         _, ids, p3, p2 = graph(torch.rand(2, 3, 220, 220) * 255)
     torch.testing.assert_close(p3, means_3d[ids])
     torch.testing.assert_close(p2, means_2d[ids])
+
+
+@pytest.mark.parametrize("head", ["classifier", "hybrid"])
+def test_test_time_flip_answers_an_image_and_its_mirror_alike(head):
+    # With the flip, the answer to the mirrored image is the mirror of the answer to the image.
+    from shared.clustering import mirror_classes
+    from shared.skeleton import FLIP_PERM
+
+    torch.manual_seed(1)
+    net = models.build_model("compact", head, 6).eval()
+    base = torch.randn(3, 14, 3) * 300
+    mirrored = base.clone()
+    mirrored[..., 0] *= -1
+    means_3d = torch.cat([base, mirrored[:, FLIP_PERM]])  # classes 0-2 and their mirrors 3-5
+    assert mirror_classes(means_3d.numpy()).tolist() == [3, 4, 5, 0, 1, 2]
+    graph = models.ExportGraph(net, means_3d, torch.rand(6, 14, 2) * 220, top_k=6, flip=True).eval()
+    x = torch.rand(1, 3, 220, 220) * 255
+    with torch.no_grad():
+        scores, ids, _, p2 = graph(x)
+        scores_m, ids_m, _, p2_m = graph(torch.flip(x, dims=[3]))
+    torch.testing.assert_close(scores_m, scores)
+    assert ((ids_m - ids).abs() == 3).all()  # each class answered by its mirror
+    if head == "hybrid":
+        torch.testing.assert_close(p2_m[0, 0, FLIP_PERM] * torch.tensor([-1.0, 1.0]) + torch.tensor([219.0, 0.0]),
+                                   p2[0, 0], rtol=1e-5, atol=1e-3)
+    with pytest.raises(ValueError, match="class head"):
+        models.ExportGraph(models.build_model("compact", "regressor", 6), flip=True)
