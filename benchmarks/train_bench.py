@@ -39,7 +39,7 @@ from services.train.data import Augment, ShardStream, resolve_shards  # noqa: E4
 from services.train.export import export_onnx  # noqa: E402
 from services.train.fit import batch_loss  # noqa: E402
 from services.train.models import ExportGraph, build_model  # noqa: E402
-from tests.services.train.toydata import write_toy_shards  # noqa: E402
+from scripts.toydata import write_toy_shards  # noqa: E402
 
 MODELS = (("compact", "classifier"), ("compact", "regressor"), ("alexnet", "classifier"), ("alexnet", "regressor"))
 

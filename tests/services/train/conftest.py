@@ -8,7 +8,7 @@ import pytest
 
 from services.train.config import Settings
 from services.train.fit import fit
-from tests.services.train.toydata import write_toy_shards
+from scripts.toydata import write_toy_shards
 
 TOY_SAMPLES = 96
 TOY_CLASSES = 4

@@ -7,7 +7,7 @@ from shared.clustering import PoseClasses
 from shared.errors import DataSourceError
 from shared.shards import ShardWriter, encode_jpeg, list_shards
 from shared.skeleton import JOINT_INDEX
-from tests.services.train.toydata import POSE_NAMES, base_poses, make_sample
+from scripts.toydata import POSE_NAMES, base_poses, make_sample
 
 
 def _ids(stream, **loader):
@@ -26,7 +26,7 @@ def test_missing_or_empty_shard_directory_is_a_clear_error(tmp_path):
 
 
 def test_several_directories_are_read_in_order(toy_shards, tmp_path):
-    from tests.services.train.toydata import write_toy_shards
+    from scripts.toydata import write_toy_shards
 
     other = write_toy_shards(tmp_path / "more", 4, 1, seed=5)
     assert data.resolve_shards([toy_shards, tmp_path / "more"]) == list_shards(toy_shards) + other

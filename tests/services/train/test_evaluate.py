@@ -12,7 +12,7 @@ from shared.camera import apply_affine, box_to_crop_affine, normalisation_box
 from shared.errors import DataSourceError, InvalidInputError
 from shared.skeleton import JOINT_INDEX
 from tests.support import REPO
-from tests.services.train.toydata import base_poses
+from scripts.toydata import base_poses
 
 
 def test_evaluation_known_answer_top1_oracle_and_classes():
