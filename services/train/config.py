@@ -14,6 +14,8 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 Arch = Literal["alexnet", "compact"]
 Head = Literal["classifier", "regressor", "hybrid"]
+#: The hybrid head's default weight of the 2D loss (``Settings.pose_2d_weight``).
+POSE_2D_WEIGHT = 10.0
 
 
 class Settings(BaseSettings):
@@ -52,7 +54,7 @@ class Settings(BaseSettings):
                              "(the classes are fitted on poses rolled the same way)")
     tilt_deg: float = Field(0.0, ge=0.0, le=180.0, description="the other samples' camera tilts by up to this, degrees")
 
-    pose_2d_weight: float = Field(10.0, ge=0.0, description="hybrid head: weight of the 2D branch's L1 loss "
+    pose_2d_weight: float = Field(POSE_2D_WEIGHT, ge=0.0, description="hybrid head: weight of the 2D branch's L1 loss "
                                   "(px / 220, summed over u and v, mean over the visible joints) beside the "
                                   "cross-entropy")
     soft_label_px: float = Field(0.0, ge=0.0, description="lifted real photos train toward softmax(-2D fit / this) "

@@ -46,7 +46,7 @@ from shared.errors import DataSourceError, InvalidInputError
 from shared.modelcard import MAX_TOP_K
 from shared.shards import sha256_file
 from services.train.classes import fit_pose_classes, save_classes
-from services.train.config import Settings
+from services.train.config import POSE_2D_WEIGHT, Settings
 from services.train.data import (Augment, LabelSet, ShardStream, draw_rolls, make_loader, read_labels,
                                  resolve_shards)
 from services.train.evaluate import TorchPredictor, evaluate_batches
@@ -274,7 +274,7 @@ def joint_l1(pred: torch.Tensor, target: torch.Tensor, visible: torch.Tensor) ->
 
 
 def batch_loss(net: nn.Module, head: str, batch: dict, device: torch.device,
-               pose_2d_weight: float = 10.0) -> tuple[torch.Tensor, dict]:
+               pose_2d_weight: float = POSE_2D_WEIGHT) -> tuple[torch.Tensor, dict]:
     """The loss of one stream batch: cross-entropy over the K classes (plus, for the hybrid
     head, ``pose_2d_weight`` times the 2D branch's ``joint_l1``), or the MSE of the normalised
     70-D regression target. Returns (loss, {"accuracy"} for the class heads, and "joint_l1")."""
@@ -297,7 +297,7 @@ def batch_loss(net: nn.Module, head: str, batch: dict, device: torch.device,
 
 @torch.no_grad()
 def validate(net: PoseNet, classes: PoseClasses | None, loader, device: torch.device, max_batches: int,
-             top_k: int = MAX_TOP_K, pose_2d_weight: float = 10.0) -> dict:
+             top_k: int = MAX_TOP_K, pose_2d_weight: float = POSE_2D_WEIGHT) -> dict:
     """Loss and pose metrics (``evaluate.Evaluation``) on at most ``max_batches`` validation batches."""
     was_training = net.training
     net.eval()
