@@ -332,25 +332,27 @@ def evaluate_pool(predictor: Predictor, pool: Pool, include_ids: set[str] | None
 def format_table(results: dict[str, dict]) -> str:
     """A text table of summaries: one row per (evaluation, top1|oracle)."""
     groups = list(JOINT_GROUPS) + ["all"]
-    head = f"{'evaluation':<34}{'n':>6}  " + "".join(f"{g:>9}" for g in groups) + f"{'MPJPE':>9}{'PA-MPJPE':>9}"
+    labels = {(name, which): f"{name} [{which if which == 'top1' else 'best-of-' + str(s.get('k'))}]"
+              for name, s in results.items() for which in ("top1", "oracle")}
+    w = max([34, *map(len, labels.values())]) + 1
+    head = f"{'evaluation':<{w}}{'n':>6}  " + "".join(f"{g:>10}" for g in groups) + f"{'MPJPE':>10}{'PA-MPJPE':>10}"
     lines = [f"2D error: px in the 220 box over visible joints ({len(EVAL_JOINTS)} evaluated); 3D: mm", head,
              "-" * len(head)]
 
     def cell(v) -> str:
-        return f"{v:9.2f}" if isinstance(v, float) and np.isfinite(v) else f"{'-':>9}"
+        return f"{v:10.2f}" if isinstance(v, float) and np.isfinite(v) else f"{'-':>10}"
 
     for name, s in results.items():
         for which in ("top1", "oracle"):
-            label = f"{name} [{which if which == 'top1' else 'best-of-' + str(s.get('k'))}]"
             g = s.get("pose_2d_px", {}).get(which, {})
-            row = f"{label:<34}{s.get('samples', 0):>6}  " + "".join(cell(g.get(x)) for x in groups)
+            row = f"{labels[name, which]:<{w}}{s.get('samples', 0):>6}  " + "".join(cell(g.get(x)) for x in groups)
             row += cell(s.get("mpjpe_mm", {}).get(which)) + cell(s.get("pa_mpjpe_mm", {}).get(which))
             lines.append(row)
         if "class_accuracy" in s:
             acc = s["class_accuracy"]
-            lines.append(f"{'':<34}class accuracy: top-1 {acc['top1']:.3f}, top-{s['k']} {acc['top_k']:.3f}")
+            lines.append(f"{'':<{w}}class accuracy: top-1 {acc['top1']:.3f}, top-{s['k']} {acc['top_k']:.3f}")
         if "no_detection" in s:
-            lines.append(f"{'':<34}no person found in {s['no_detection']} of {s.get('samples', 0)} crops "
+            lines.append(f"{'':<{w}}no person found in {s['no_detection']} of {s.get('samples', 0)} crops "
                          "(scored as all joints at the crop centre)")
     return "\n".join(lines)
 

@@ -161,3 +161,14 @@ def test_run_eval_on_the_in_repo_lsp_sample(trained_run, tmp_path):
     (res,) = report["results"].values()
     assert res["samples"] + res["skipped"]["too_few_visible_joints"] == 20
     assert 0 < res["pose_2d_px"]["top1"]["all"] < 220
+
+
+def test_table_columns_line_up_for_long_names():
+    from services.train.evaluate import format_table
+
+    groups = {g: 10.0 for g in ("feet", "knees", "hips", "hands", "elbows", "shoulders", "head", "all")}
+    summary = {"samples": 5, "k": 50, "pose_2d_px": {"top1": groups, "oracle": groups}, "mpjpe_mm": {"top1": 1.0}}
+    lines = format_table({"lsp:lspet/onnx:" + "x" * 60: summary, "short": summary}).splitlines()
+    head, rows = lines[1], lines[3:]
+    assert len(rows) == 4 and all(len(r) == len(head) for r in rows)
+    assert "elbows shoulders" in " ".join(head.split())
