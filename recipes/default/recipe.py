@@ -118,11 +118,12 @@ def card_metrics(root: Path, run_name: str) -> Path:
 
 
 def export(cfg: dict, root: Path, out: Path, run_name: str, refine: bool = True) -> None:
-    """Export a run to ``out``; ``refine=False``: a hybrid run's class means alone (id suffix -class-means)."""
+    """Export a run to ``out`` (with the test-time flip when config ``flip_test`` says so);
+    ``refine=False``: a hybrid run's class means alone (id suffix -class-means)."""
     model_id = cfg["model_ids"][run_name] + ("" if refine else "-class-means")
     run([sys.executable, "-m", "services.train", "export", "--checkpoint", str(root / run_name),
          "--out", str(out), "--model-id", model_id, "--metrics", str(card_metrics(root, run_name)),
-         *([] if refine else ["--no-refine"])])
+         *([] if refine else ["--no-refine"]), *(["--flip-test"] if cfg.get("flip_test") else [])])
     # The card names the commands that reproduce this model, beside the training command it records.
     card_path = out / "model.json"
     card = json.loads(card_path.read_text())

@@ -40,3 +40,17 @@ def test_finetune_starts_from_fit_on_lifted_photos_and_some_synthetic_shards(tmp
 def test_the_shipped_run_is_one_the_recipe_evaluates():
     cfg = json.loads(recipe.CONFIG.read_text())
     assert cfg["ship"] in recipe.RUNS and set(cfg["model_ids"]) == set(recipe.RUNS)
+
+
+@pytest.mark.parametrize("flip_test", [False, True])
+def test_exports_pass_the_flip_and_the_class_means_variant(tmp_path, commands, flip_test):
+    cfg = {**json.loads(recipe.CONFIG.read_text()), "flip_test": flip_test}
+    for name in ("model", "classes"):  # what the (not run) export command would have written
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "model.json").write_text('{"training": {}}')
+    recipe.export(cfg, tmp_path, tmp_path / "model", "finetune")
+    recipe.export(cfg, tmp_path, tmp_path / "classes", "finetune", refine=False)
+    shipped, classes = (vars(build_parser().parse_args(c)) for c in commands)
+    assert shipped["flip"] is classes["flip"] is flip_test
+    assert shipped["refine"] and not classes["refine"]
+    assert classes["model_id"] == shipped["model_id"] + "-class-means"
