@@ -41,7 +41,7 @@ from services.train.fit import batch_loss  # noqa: E402
 from services.train.models import ExportGraph, build_model  # noqa: E402
 from scripts.toydata import write_toy_shards  # noqa: E402
 
-MODELS = (("compact", "classifier"), ("compact", "regressor"), ("alexnet", "classifier"), ("alexnet", "regressor"))
+MODELS = tuple((arch, head) for arch in ("compact", "alexnet") for head in ("classifier", "hybrid", "regressor"))
 
 
 def train_speed(arch: str, head: str, k: int, batch: int, steps: int) -> float:
@@ -50,7 +50,7 @@ def train_speed(arch: str, head: str, k: int, batch: int, steps: int) -> float:
     opt = torch.optim.AdamW(net.parameters(), lr=1e-4)
     data = {"image": torch.randint(0, 256, (batch, 3, 220, 220), dtype=torch.uint8),
             "label": torch.randint(0, k, (batch,)), "pose_3d": torch.randn(batch, 14, 3) * 300,
-            "pose_2d": torch.rand(batch, 14, 2) * 220}
+            "pose_2d": torch.rand(batch, 14, 2) * 220, "visible": torch.ones(batch, 14, dtype=torch.bool)}
     times = []
     for i in range(steps + 1):
         start = time.perf_counter()
