@@ -246,9 +246,6 @@ class ExportGraph(nn.Module):
         if flip and not self.classifier:
             raise ValueError("the test-time flip needs a class head")
         self.flip = flip
-        if flip:
-            self.register_buffer("mirror", torch.from_numpy(mirror_classes(means_3d.numpy())))
-            self.register_buffer("flip_perm", torch.as_tensor(FLIP_PERM, dtype=torch.int64))
         if self.classifier:
             if means_3d is None or means_2d is None or len(means_3d) != net.num_classes:
                 raise ValueError("a classifier export needs K class-mean 3D and 2D poses")
@@ -258,6 +255,9 @@ class ExportGraph(nn.Module):
                 scale, offset = weak_perspective_fit(means_3d.numpy(), means_2d.numpy())
                 self.register_buffer("scale", torch.from_numpy(scale).to(torch.float32))
                 self.register_buffer("offset", torch.from_numpy(offset).to(torch.float32))
+        if flip:
+            self.register_buffer("mirror", torch.from_numpy(mirror_classes(self.means_3d.numpy())))
+            self.register_buffer("flip_perm", torch.as_tensor(FLIP_PERM, dtype=torch.int64))
         self.top_k = min(top_k, net.num_classes) if self.classifier else 1
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
