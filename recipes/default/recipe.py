@@ -4,14 +4,16 @@
 
 Steps:
 - ``synth``: the synthetic training set (paper section 3), shards in ROOT/shards.
-- ``fit``: the classifier on the synthetic images alone (the paper's
-  protocol, plus camera roll: config ``fit``), run ROOT/train.
+- ``fit``: the model (config ``fit``: the hybrid head, classes plus a 2D
+  branch) on the synthetic images alone (the paper's protocol, plus camera
+  roll), run ROOT/train.
 - ``lift``: the real pool photos, cut out with the DESIGN box and labelled
   with the best-fitting class of ``fit`` (``services.train.lift``), in ROOT/lifted.
 - ``finetune``: ``fit``'s model trained further on the lifted photos mixed
   with some synthetic shards (config ``finetune``), run ROOT/finetune.
-- ``eval``: each of the two runs, exported, on the held-out real photos
-  (with the mean-pose baseline) and on the synthetic validation split.
+- ``eval``: each of the two runs, exported as it ships (config ``flip_test``),
+  on the held-out real photos (with the mean-pose baseline; a hybrid run also
+  with its class means alone) and on the synthetic validation split.
 - ``export``: the run named by config ``ship`` to models/default/.
 - ``regressor``: the holistic regressor baseline (synthetic images alone).
 
@@ -101,7 +103,7 @@ def regressor(cfg: dict, root: Path) -> None:
 
 REPRODUCE = ["python -m scripts.make_sample_data  # the 500 held-out validation ids",
              "python -m recipes.default.recipe all  # synth, fit, lift, finetune, eval, export (each step resumable)"]
-#: The runs that ``eval`` measures: the synthetic-only classifier and its fine-tuned successor.
+#: The runs that ``eval`` measures: the synthetic-only run and its fine-tuned successor.
 RUNS = ("train", "finetune")
 
 
