@@ -162,9 +162,9 @@ class JointBranch(nn.Module):
 class PoseNet(nn.Module):
     """normalise -> backbone -> linear output layer (and, for ``hybrid``, the 2D branch).
 
-    forward(image (B, 3, 220, 220) float32 RGB 0..255) -> (B, num_outputs):
-    class logits (classifier), normalised poses (regressor), or K logits then
-    the (14, 2) px 2D pose flattened (hybrid; ``split_hybrid``).
+    forward(image (B, 3, 220, 220) float32 RGB 0..255) -> (B, K) class logits
+    (classifier), (B, 70) normalised poses (regressor), or (B, K + 28): K
+    logits then the (14, 2) px 2D pose flattened (hybrid; ``split_hybrid``).
     """
 
     def __init__(self, arch: str, head: str, num_classes: int) -> None:
@@ -190,11 +190,6 @@ class PoseNet(nn.Module):
             if i in self.taps:
                 maps.append(x)
         return torch.cat([self.output(x), self.joints(maps).flatten(1)], dim=1)
-
-
-def num_outputs(head: str, num_classes: int) -> int:
-    """Width of the network's output: K (classifier), 70 (regressor), K + 28 (hybrid)."""
-    return {"classifier": num_classes, "regressor": REGRESSION_DIM, "hybrid": num_classes + NUM_JOINTS * 2}[head]
 
 
 def split_hybrid(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

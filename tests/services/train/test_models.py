@@ -10,8 +10,7 @@ from services.train import models
 def test_output_width_of_every_model(arch, head):
     net = models.build_model(arch, head, num_classes=9).eval()
     out = net(torch.rand(2, 3, 220, 220) * 255)
-    assert out.shape == (2, models.num_outputs(head, 9))
-    assert out.shape[1] == {"classifier": 9, "regressor": 70, "hybrid": 9 + 28}[head]
+    assert out.shape == (2, {"classifier": 9, "regressor": 70, "hybrid": 9 + 28}[head])
     assert torch.isfinite(out).all()
 
 
