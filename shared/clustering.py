@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.errors import InvalidInputError, ShapeError
-from shared.skeleton import EVAL_JOINTS, NUM_JOINTS, flip_joints
+from shared.skeleton import EVAL_JOINTS, NUM_JOINTS, mirror_pose_3d
 
 POSE_DIM = NUM_JOINTS * 3
 
@@ -129,9 +129,8 @@ def mirror_classes(means_3d: np.ndarray) -> np.ndarray:
     one whose mean is nearest to the mirrored mean. Returns (K,) int64 in
     [0, K) (a class that is its own mirror maps to itself).
     """
-    mirrored = np.array(means_3d, np.float64, copy=True)
-    mirrored[..., 0] = -mirrored[..., 0]
-    return assign_nearest(flatten_poses(flip_joints(mirrored, axis=-2)), flatten_poses(np.asarray(means_3d)))
+    mirrored = mirror_pose_3d(np.asarray(means_3d, np.float64))
+    return assign_nearest(flatten_poses(mirrored), flatten_poses(np.asarray(means_3d)))
 
 
 def assign_classes(poses_3d: np.ndarray, classes: PoseClasses) -> np.ndarray:

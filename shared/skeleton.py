@@ -123,6 +123,18 @@ def flip_joints(values: np.ndarray, axis: int = -2) -> np.ndarray:
     return np.take(values, FLIP_PERM, axis=axis)
 
 
+def mirror_pose_3d(poses: np.ndarray) -> np.ndarray:
+    """The left/right mirror image of camera-frame 3D poses.
+
+    poses: (..., 14, 3) mm. The mirror negates x and swaps the left and
+    right joint labels (a mirrored right wrist is a left wrist); mirroring
+    twice gives the poses back. Returns a new float array of the same shape.
+    """
+    mirrored = np.array(poses, copy=True)
+    mirrored[..., 0] = -mirrored[..., 0]
+    return flip_joints(mirrored, axis=-2)
+
+
 # --- BVH rigs: LSP joint name -> BVH joint name, per rig. -------------------------
 # mocap.load_bvh uses the first rig whose joints all exist in a file. Per rig:
 # - cmu (CMU Graphics Lab skeleton, ASF converted to BVH): "neck" is the joint

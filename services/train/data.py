@@ -24,7 +24,7 @@ Choices where the paper is silent (written down here, as DESIGN.md asks):
   sample id) so it does not depend on the worker layout: a horizontal flip
   that mirrors the image, the 2D pose (u -> width - 1 - u, as
   ``shared.sources`` mirrors pool images) and the 3D pose (x -> -x in the
-  camera frame) and swaps left and right (``skeleton.flip_joints``); then the
+  camera frame) and swaps left and right (``skeleton.mirror_pose_3d``); then the
   class is re-assigned from the flipped 3D pose. Then a camera roll
   (``camera.roll_view``: the image turns, the box is re-normalised, the 3D
   pose turns about the optical axis, and the class is re-assigned; the image
@@ -63,7 +63,7 @@ from shared.camera import CROP_SIZE, apply_affine, roll_view
 from shared.clustering import PoseClasses, assign_nearest, flatten_poses, soft_class_targets
 from shared.errors import DataSourceError, InvalidInputError
 from shared.shards import decode_jpeg, iter_shard, list_shards
-from shared.skeleton import NUM_JOINTS, flip_joints
+from shared.skeleton import NUM_JOINTS, mirror_pose_3d
 from shared.sources import mirror_pose, mirror_visible
 
 ERROR_KINDS = ("bad_shard", "bad_sample", "bad_image", "bad_label")
@@ -213,9 +213,7 @@ def mirror_sample(image: np.ndarray, pose_2d: np.ndarray, pose_3d: np.ndarray, v
     visible: (14,). Joint labels swap sides (a mirrored right wrist is a left
     wrist). Mirroring twice gives the sample back.
     """
-    p3 = pose_3d.copy()
-    p3[:, 0] = -p3[:, 0]
-    return (np.ascontiguousarray(image[:, ::-1]), mirror_pose(pose_2d, image.shape[1]), flip_joints(p3),
+    return (np.ascontiguousarray(image[:, ::-1]), mirror_pose(pose_2d, image.shape[1]), mirror_pose_3d(pose_3d),
             mirror_visible(visible))
 
 

@@ -50,6 +50,17 @@ def test_flip_joints_on_poses_and_visibility():
     assert sk.flip_joints(vis, axis=-1)[0, 0] == sk.JOINT_INDEX["l_ankle"]
 
 
+def test_mirror_pose_3d_known_answer():
+    pose = np.zeros((sk.NUM_JOINTS, 3))
+    pose[sk.JOINT_INDEX["r_wrist"]] = [300.0, -100.0, 50.0]  # right wrist, to the camera's right
+    mirrored = sk.mirror_pose_3d(pose[None])[0]
+    # The mirror's left wrist sits where the right one was, with x negated; the rest stays at 0.
+    assert np.array_equal(mirrored[sk.JOINT_INDEX["l_wrist"]], [-300.0, -100.0, 50.0])
+    assert np.count_nonzero(mirrored) == 3
+    assert np.array_equal(sk.mirror_pose_3d(mirrored), pose)
+    assert np.array_equal(pose[sk.JOINT_INDEX["r_wrist"]], [300.0, -100.0, 50.0])  # input untouched
+
+
 def test_torso_centre_known_answer():
     pose = np.zeros((14, 3))
     pose[list(sk.TORSO_JOINTS)] = [[0, 0, 0], [4, 0, 0], [0, 8, 0], [4, 8, 4]]
