@@ -17,6 +17,13 @@ Choices where the paper is silent (written down here, as DESIGN.md asks):
   shards go round-robin to the workers; with fewer, every worker reads all
   shards and keeps every n-th sample, so no worker idles and no sample is
   seen twice in an epoch.
+- **Mixing:** a shuffling stream reads up to ``INTERLEAVE_SHARDS`` of its
+  shards at once and draws each next sample from one of them at random, in
+  proportion to their sizes (``interleave``), before the shuffle buffer. A
+  run on several sources (lifted real photos and synthetic shards) thus sees
+  all of them in every batch; read one shard after the other, the batches
+  came in runs from one source, so batch norm's batch statistics followed the
+  source while its running averages, used at test time, mixed them.
 - **Bad data** never stops a run: an unreadable shard, a sample with a
   missing part, an undecodable JPEG or a label of the wrong shape is skipped
   and counted (``ShardStream.error_counts``), across worker processes.
@@ -50,7 +57,7 @@ import hashlib
 import os
 import zlib
 from collections import Counter
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -69,6 +76,8 @@ from shared.sources import mirror_pose, mirror_visible
 ERROR_KINDS = ("bad_shard", "bad_sample", "bad_image", "bad_label")
 _MAX_SLOTS = 256  # (rank-local) DataLoader workers that can report errors
 SPLITS = ("train", "val", "all")
+#: Shards a shuffling stream reads at once, mixed sample by sample (``interleave``).
+INTERLEAVE_SHARDS = 16
 
 
 @dataclass(frozen=True)
@@ -263,6 +272,39 @@ def augment_sample(image: np.ndarray, pose_2d: np.ndarray, pose_3d: np.ndarray, 
     return image, pose_2d, pose_3d, visible, flipped
 
 
+def interleave(streams: Iterable[tuple[float, Iterator]], rng: np.random.Generator, cycle: int) -> Iterator:
+    """The items of several iterators, mixed at random, at most ``cycle`` of them open at once.
+
+    streams: (weight > 0, iterator) pairs, opened lazily in order. Each next
+    item comes from one of the open iterators, drawn with probability
+    proportional to its weight (for shards, their size in bytes, so that they
+    drain at about the same rate); an exhausted one makes room for the next.
+    Every item of every iterator comes out exactly once, and each iterator's
+    items keep their order.
+    """
+    pending = iter(streams)
+    active: list[tuple[float, Iterator]] = []
+    while True:
+        while len(active) < cycle and (stream := next(pending, None)) is not None:
+            active.append(stream)
+        if not active:
+            return
+        weights = np.array([w for w, _ in active], np.float64)
+        i = int(rng.choice(len(active), p=weights / weights.sum()))
+        try:
+            yield next(active[i][1])
+        except StopIteration:
+            active.pop(i)
+
+
+def _size(path: Path) -> int:
+    """A shard's weight in ``interleave``: its size in bytes (1 when unreadable: ``iter_shard`` counts it)."""
+    try:
+        return max(path.stat().st_size, 1)
+    except OSError:
+        return 1
+
+
 def dist_rank() -> tuple[int, int]:
     """(rank, world size) of this process under torch.distributed, else (0, 1)."""
     if torch.distributed.is_available() and torch.distributed.is_initialized():
@@ -335,19 +377,30 @@ class ShardStream(IterableDataset):
         shards = [self.shards[i] for i in order] if self.shuffle_buffer > 0 else self.shards
         by_shard = len(shards) >= workers
         mine = shards[worker::workers] if by_shard else shards
+        streams = ((_size(shard), self._entries(shard, slot, count=by_shard or worker == 0)) for shard in mine)
+        if self.shuffle_buffer > 0:
+            # The same draw in every worker: without whole shards each, they must see one order.
+            entries = interleave(streams, np.random.default_rng([self.seed, self.epoch, 3]), INTERLEAVE_SHARDS)
+        else:
+            entries = (entry for _, stream in streams for entry in stream)
         n = 0
-        for shard in mine:
-            counter: Counter = Counter()
-            for key, jpeg, label in iter_shard(shard, counter):
-                if not in_split(label, key, self.split, self.val_fraction):
-                    continue
-                if self.include_ids is not None and sample_id(shard, key) not in self.include_ids:
-                    continue
-                n += 1
-                if by_shard or (n - 1) % workers == worker:
-                    yield shard, key, jpeg, label
-            if by_shard or worker == 0:  # all workers read every shard otherwise: count once
-                self._count(slot, counter)
+        for shard, key, jpeg, label in entries:
+            if not in_split(label, key, self.split, self.val_fraction):
+                continue
+            if self.include_ids is not None and sample_id(shard, key) not in self.include_ids:
+                continue
+            n += 1
+            if by_shard or (n - 1) % workers == worker:
+                yield shard, key, jpeg, label
+
+    def _entries(self, shard: Path, slot: int, count: bool) -> Iterator[tuple[Path, str, bytes, dict]]:
+        """The entries of one shard; its skipped items are counted at its end when ``count``
+        (all workers read every shard when there are fewer shards than workers: one counts)."""
+        counter: Counter = Counter()
+        for key, jpeg, label in iter_shard(shard, counter):
+            yield shard, key, jpeg, label
+        if count:
+            self._count(slot, counter)
 
     def _count(self, slot: int, counter: dict[str, int]) -> None:
         for kind, n in counter.items():

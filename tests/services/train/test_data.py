@@ -7,7 +7,7 @@ from shared.clustering import PoseClasses
 from shared.errors import DataSourceError
 from shared.shards import ShardWriter, encode_jpeg, list_shards
 from shared.skeleton import JOINT_INDEX
-from scripts.toydata import POSE_NAMES, base_poses, make_sample
+from scripts.toydata import POSE_NAMES, base_poses, make_sample, write_toy_shards
 
 
 def _ids(stream, **loader):
@@ -26,8 +26,6 @@ def test_missing_or_empty_shard_directory_is_a_clear_error(tmp_path):
 
 
 def test_several_directories_are_read_in_order(toy_shards, tmp_path):
-    from scripts.toydata import write_toy_shards
-
     other = write_toy_shards(tmp_path / "more", 4, 1, seed=5)
     assert data.resolve_shards([toy_shards, tmp_path / "more"]) == list_shards(toy_shards) + other
 
@@ -94,6 +92,44 @@ def test_skipping_batches_resumes_the_same_stream(toy_shards, num_workers):
 
     full = batches(0)
     assert batches(3) == full[3:]
+
+
+def test_interleave_yields_every_item_once_in_stream_order():
+    def stream(name, n):
+        yield from (f"{name}{i}" for i in range(n))
+
+    streams = ((w, stream(name, n)) for name, w, n in (("a", 1.0, 30), ("b", 3.0, 90), ("c", 1.0, 5)))
+    out = list(data.interleave(streams, np.random.default_rng(0), cycle=2))
+    assert sorted(out) == sorted([f"a{i}" for i in range(30)] + [f"b{i}" for i in range(90)] + ["c0", "c1", "c2",
+                                                                                               "c3", "c4"])
+    for name, n in (("a", 30), ("b", 90), ("c", 5)):
+        assert [x for x in out if x[0] == name] == [f"{name}{i}" for i in range(n)]
+    # Two open at once: "c" opens only when "a" or "b" has run out; "a" and "b" are mixed from the start.
+    before_c = set(out[:out.index("c0")])
+    assert "a29" in before_c or "b89" in before_c
+    assert {x[0] for x in out[:10]} == {"a", "b"}
+    # Weights 1:3 with sizes 30:90: both run out at about the same time.
+    assert out.index("a29") > 90
+
+
+def test_interleave_one_at_a_time_is_the_concatenation():
+    streams = [(1.0, iter(range(3))), (5.0, iter(range(3, 5)))]
+    assert list(data.interleave(streams, np.random.default_rng(0), cycle=1)) == [0, 1, 2, 3, 4]
+
+
+def test_a_shuffling_stream_mixes_its_sources_in_every_batch(tmp_path):
+    # Two sources of 48 samples, each in shards of 12: read one shard after the other with a small shuffle
+    # buffer, every batch would come from one source.
+    folders = [tmp_path / "a", tmp_path / "b"]
+    write_toy_shards(folders[0], 48, num_shards=4)
+    for i, path in enumerate(write_toy_shards(folders[1], 48, num_shards=4, seed=1)):
+        path.rename(path.with_name(f"shard-{10 + i:05d}.tar"))  # sample ids name the shard: keep them apart
+    shards = data.resolve_shards(folders)
+    sources = {sid: src for src, f in zip("ab", folders) for sid in data.read_labels(data.resolve_shards([f])).ids}
+    assert len(sources) == 96
+    stream = data.ShardStream(shards, split="all", shuffle_buffer=4, seed=0)
+    batches = [{sources[i] for i in b["id"]} for b in data.make_loader(stream, 8, 0, drop_last=True)]
+    assert len(batches) == 12 and sum(len(b) == 2 for b in batches) >= 10
 
 
 def test_mirror_known_answer_and_twice_is_identity():
