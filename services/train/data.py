@@ -58,6 +58,7 @@ import os
 import zlib
 from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
+from itertools import chain
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -377,12 +378,13 @@ class ShardStream(IterableDataset):
         shards = [self.shards[i] for i in order] if self.shuffle_buffer > 0 else self.shards
         by_shard = len(shards) >= workers
         mine = shards[worker::workers] if by_shard else shards
-        streams = ((_size(shard), self._entries(shard, slot, count=by_shard or worker == 0)) for shard in mine)
+        streams = (self._entries(shard, slot, count=by_shard or worker == 0) for shard in mine)
         if self.shuffle_buffer > 0:
             # The same draw in every worker: without whole shards each, they must see one order.
-            entries = interleave(streams, np.random.default_rng([self.seed, self.epoch, 3]), INTERLEAVE_SHARDS)
+            entries = interleave(zip(map(_size, mine), streams), np.random.default_rng([self.seed, self.epoch, 3]),
+                                 INTERLEAVE_SHARDS)
         else:
-            entries = (entry for _, stream in streams for entry in stream)
+            entries = chain.from_iterable(streams)
         n = 0
         for shard, key, jpeg, label in entries:
             if not in_split(label, key, self.split, self.val_fraction):
