@@ -67,6 +67,11 @@ class OnnxPredictor:
         return dict(zip(OUTPUT_NAMES, outs))
 
 
+def answer_arrays(outs: Sequence[torch.Tensor]) -> dict[str, np.ndarray]:
+    """An ``ExportGraph``'s outputs, as the ONNX session names them (``OUTPUT_NAMES``)."""
+    return {name: t.cpu().numpy() for name, t in zip(OUTPUT_NAMES, outs)}
+
+
 class TorchPredictor:
     """An ``ExportGraph`` run by torch (the graph before export)."""
 
@@ -90,8 +95,7 @@ class TorchPredictor:
     @torch.no_grad()
     def predict(self, images: np.ndarray) -> dict[str, np.ndarray]:
         x = torch.as_tensor(np.asarray(images, np.float32), device=self.device)
-        outs = self.graph(x)
-        return {name: t.cpu().numpy() for name, t in zip(OUTPUT_NAMES, outs)}
+        return answer_arrays(self.graph(x))
 
 
 class MeanPosePredictor:
@@ -229,6 +233,11 @@ class Evaluation:
             self.correct.append(ids[:, 0] == gt_class)
             self.correct_k.append((ids == gt_class[:, None]).any(axis=1))
 
+    def add_batch(self, out: dict[str, np.ndarray], batch: dict, with_classes: bool = False) -> None:
+        """``add`` with the ground truth of a shard-stream batch (dict of tensors)."""
+        self.add(out, batch["pose_2d"].numpy(), batch["visible"].numpy(), batch["pose_3d"].numpy(),
+                 batch["label"].numpy() if with_classes else None)
+
     def summary(self) -> dict:
         """{"samples", "k", "pose_2d_px": {"top1": groups, "oracle": groups}, and where
         known "mpjpe_mm", "pa_mpjpe_mm" ({"top1", "oracle"}) and "class_accuracy"}."""
@@ -261,9 +270,7 @@ def evaluate_batches(predictor: Predictor, batches: Iterable[dict], k: int | Non
     for i, batch in enumerate(batches):
         if max_batches is not None and i >= max_batches:
             break
-        out = predictor.predict(images_to_input(batch["image"]))
-        gt_class = batch["label"].numpy() if with_classes else None
-        ev.add(out, batch["pose_2d"].numpy(), batch["visible"].numpy(), batch["pose_3d"].numpy(), gt_class)
+        ev.add_batch(predictor.predict(images_to_input(batch["image"])), batch, with_classes)
     return ev.summary()
 
 

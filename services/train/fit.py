@@ -49,7 +49,7 @@ from services.train.classes import fit_pose_classes, save_classes
 from services.train.config import POSE_2D_WEIGHT, Settings
 from services.train.data import (Augment, LabelSet, ShardStream, draw_rolls, make_loader, read_labels,
                                  resolve_shards)
-from services.train.evaluate import TorchPredictor, evaluate_batches
+from services.train.evaluate import Evaluation, answer_arrays
 from services.train.models import (CLASS_HEADS, ExportGraph, PoseNet, build_model, encode_regression_targets,
                                    split_hybrid)
 
@@ -274,12 +274,13 @@ def joint_l1(pred: torch.Tensor, target: torch.Tensor, visible: torch.Tensor) ->
 
 
 def batch_loss(net: nn.Module, head: str, batch: dict, device: torch.device,
-               pose_2d_weight: float = POSE_2D_WEIGHT) -> tuple[torch.Tensor, dict]:
+               pose_2d_weight: float = POSE_2D_WEIGHT, out: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
     """The loss of one stream batch: cross-entropy over the K classes (plus, for the hybrid
     head, ``pose_2d_weight`` times the 2D branch's ``joint_l1``), or the MSE of the normalised
-    70-D regression target. Returns (loss, {"accuracy"} for the class heads, and "joint_l1")."""
-    images = batch["image"].to(device, non_blocking=True).float()
-    out = net(images)
+    70-D regression target. ``out``: the net's output for the batch, when already run.
+    Returns (loss, {"accuracy"} for the class heads, and "joint_l1")."""
+    if out is None:
+        out = net(batch["image"].to(device, non_blocking=True).float())
     if head in CLASS_HEADS:
         logits, pose_2d = split_hybrid(out) if head == "hybrid" else (out, None)
         target = batch["label"].to(device)
@@ -306,15 +307,15 @@ def validate(net: PoseNet, classes: PoseClasses | None, loader, device: torch.de
     else:
         graph = ExportGraph(net)
     losses: list[float] = []
-
-    def batches():
-        for i, batch in enumerate(loader):
-            if i >= max_batches:
-                return
-            losses.append(float(batch_loss(net, net.head_type, batch, device, pose_2d_weight)[0]))
-            yield batch
-
-    summary = evaluate_batches(TorchPredictor(graph, device), batches(), with_classes=classes is not None)
+    ev = Evaluation()
+    for i, batch in enumerate(loader):  # one forward pass per batch serves the loss and the answers
+        if i >= max_batches:
+            break
+        images = batch["image"].to(device, non_blocking=True).float()
+        out = net(images)
+        losses.append(float(batch_loss(net, net.head_type, batch, device, pose_2d_weight, out=out)[0]))
+        ev.add_batch(answer_arrays(graph.answer(out, images)), batch, with_classes=classes is not None)
+    summary = ev.summary()
     net.train(was_training)
     if losses:
         summary["loss"] = float(np.mean(losses))

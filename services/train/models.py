@@ -256,7 +256,10 @@ class ExportGraph(nn.Module):
         self.top_k = min(top_k, net.num_classes) if self.classifier else 1
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        out = self.net(image)
+        return self.answer(self.net(image), image)
+
+    def answer(self, out: torch.Tensor, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``forward`` given the net's output ``out`` for ``image`` (the flip runs the net once more)."""
         if not self.classifier:
             pose_3d, pose_2d = decode_regression(out)
             scores = torch.ones_like(out[:, :1])

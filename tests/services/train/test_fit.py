@@ -159,3 +159,31 @@ def test_hybrid_run_trains_its_2d_branch_and_exports_both_answers(toy_shards, tm
     assert refined["version"] != classes["version"]
     flipped = export_model(result.checkpoint, tmp_path / "flipped", flip=True)
     assert flipped["test_time_flip"] and not refined["test_time_flip"]
+
+
+def test_validate_runs_the_net_once_per_batch_and_matches_the_two_pass_reference(toy_shards, tmp_path):
+    from services.train.data import ShardStream, make_loader, resolve_shards
+    from services.train.evaluate import TorchPredictor, evaluate_batches
+    from services.train.fit import batch_loss, graph_from_checkpoint, validate
+
+    result = fit(toy_settings(toy_shards, tmp_path / "hybrid", head="hybrid", max_steps=4))
+    ckpt = load_checkpoint(result.checkpoint)
+    graph, classes = graph_from_checkpoint(ckpt, TOY_CLASSES)
+    net = graph.net.eval()
+    stream = ShardStream(resolve_shards([toy_shards]), split="val", val_fraction=0.2, classes=classes)
+    batches = list(make_loader(stream, 8, 0, drop_last=False))
+    assert len(batches) > 1
+    calls = []
+    hook = net.register_forward_hook(lambda *_: calls.append(1))
+    got = validate(net, classes, batches, torch.device("cpu"), max_batches=len(batches), top_k=TOY_CLASSES)
+    assert len(calls) == len(batches)
+    hook.remove()
+    # The reference: the loss and the answers each from their own forward pass.
+    with torch.no_grad():
+        losses = [float(batch_loss(net, "hybrid", b, torch.device("cpu"))[0]) for b in batches]
+    want = evaluate_batches(TorchPredictor(graph), batches, with_classes=True)
+    assert got["loss"] == pytest.approx(sum(losses) / len(losses), rel=1e-5)
+    assert got["samples"] == want["samples"] > 0
+    assert got["pose_2d_px"]["top1"]["all"] == pytest.approx(want["pose_2d_px"]["top1"]["all"], rel=1e-5)
+    assert got["mpjpe_mm"] == pytest.approx(want["mpjpe_mm"], rel=1e-5)
+    assert got["class_accuracy"] == want["class_accuracy"]
