@@ -306,6 +306,7 @@ def validate(net: PoseNet, classes: PoseClasses | None, loader, device: torch.de
         graph = ExportGraph(net, torch.from_numpy(classes.means_3d), torch.from_numpy(classes.means_2d), top_k)
     else:
         graph = ExportGraph(net)
+    graph.to(device)  # the class means, beside the net
     losses: list[float] = []
     ev = Evaluation()
     for i, batch in enumerate(loader):  # one forward pass per batch serves the loss and the answers
