@@ -128,8 +128,12 @@ def resolve_shards(paths: Sequence[str | os.PathLike]) -> list[Path]:
 
 
 def sample_id(shard: Path, key: str) -> str:
-    """Stable id of a shard sample: ``{shard stem}/{key}``."""
-    return f"{shard.stem}/{key}"
+    """Stable id of a shard sample: ``{folder name}/{shard stem}/{key}``.
+
+    The folder keeps apart the samples of two folders with a shard of the same
+    name (``lifted/shard-00000.tar`` and ``shards/shard-00000.tar``).
+    """
+    return f"{shard.parent.name}/{shard.stem}/{key}"
 
 
 def split_fraction(label: dict, key: str) -> float:

@@ -30,6 +30,17 @@ def test_several_directories_are_read_in_order(toy_shards, tmp_path):
     assert data.resolve_shards([toy_shards, tmp_path / "more"]) == list_shards(toy_shards) + other
 
 
+def test_same_named_shards_of_two_folders_keep_distinct_ids(tmp_path):
+    first = write_toy_shards(tmp_path / "shards", 4, 1, seed=5)
+    second = write_toy_shards(tmp_path / "lifted", 4, 1, seed=5)
+    assert [p.name for p in first] == [p.name for p in second]  # the same keys in same-named shards
+    shards = data.resolve_shards([tmp_path / "shards", tmp_path / "lifted"])
+    labels = data.read_labels(shards, split="all")
+    streamed = _ids(data.ShardStream(shards, split="all"), batch_size=4, num_workers=0)
+    assert sorted(streamed) == sorted(labels.ids)
+    assert len(set(labels.ids)) == len(labels.ids) == 2 * len(data.read_labels(first, split="all").ids)
+    assert {i.split("/")[0] for i in labels.ids} == {"shards", "lifted"}
+
 def test_corrupt_shards_and_samples_are_skipped_and_counted(tmp_path):
     rng = np.random.default_rng(0)
     good = [make_sample(rng, i % 4, i) for i in range(3)]
@@ -40,7 +51,7 @@ def test_corrupt_shards_and_samples_are_skipped_and_counted(tmp_path):
         w.write("badlabel", encode_jpeg(good[0].image), {**good[0].label(), "pose_2d": [[0, 0]] * 13})
     (tmp_path / "shard-00001.tar").write_bytes(b"this is no tar file" * 100)
     stream = data.ShardStream(data.resolve_shards([tmp_path]), split="all")
-    assert _ids(stream, batch_size=2, num_workers=0) == [f"shard-00000/good{i}" for i in range(3)]
+    assert _ids(stream, batch_size=2, num_workers=0) == [f"{tmp_path.name}/shard-00000/good{i}" for i in range(3)]
     assert stream.error_counts() == {"bad_shard": 1, "bad_sample": 0, "bad_image": 1, "bad_label": 1}
 
 
@@ -51,8 +62,8 @@ def test_a_truncated_shard_does_not_stop_the_stream(toy_shards, tmp_path):
     (tmp_path / "shard-00001.tar").write_bytes(shards[1].read_bytes())
     stream = data.ShardStream(data.resolve_shards([tmp_path]), split="all")
     ids = _ids(stream, batch_size=8, num_workers=0)
-    assert sum(i.startswith("shard-00001/") for i in ids) == 24  # the whole good shard
-    assert 0 < sum(i.startswith("shard-00000/") for i in ids) < 24
+    assert sum(i.startswith(f"{tmp_path.name}/shard-00001/") for i in ids) == 24  # the whole good shard
+    assert 0 < sum(i.startswith(f"{tmp_path.name}/shard-00000/") for i in ids) < 24
     errors = stream.error_counts()
     assert errors["bad_shard"] + errors["bad_sample"] >= 1
 
