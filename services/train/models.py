@@ -273,7 +273,8 @@ class ExportGraph(nn.Module):
             # P(class k | image) from the mirror: P(mirror of k | mirrored image).
             probs = 0.5 * (probs + torch.softmax(logits_m, dim=1)[:, self.mirror])
             if pose_2d is not None:  # back to the image: u -> 219 - u (shared.sources.mirror_pose), sides swap
-                back = pose_2d_m[:, self.flip_perm] * torch.tensor([-1.0, 1.0]) + torch.tensor([CROP_SIZE - 1.0, 0.0])
+                swapped = pose_2d_m[:, self.flip_perm]
+                back = torch.stack([(CROP_SIZE - 1.0) - swapped[..., 0], swapped[..., 1]], dim=-1)
                 pose_2d = 0.5 * (pose_2d + back)
         scores, class_ids = torch.topk(probs, self.top_k, dim=1)
         if not self.refine:

@@ -111,6 +111,18 @@ def test_hybrid_graph_without_refinement_serves_the_class_means():
     torch.testing.assert_close(p2, means_2d[ids])
 
 
+@pytest.mark.parametrize("refine", [True, False])
+def test_the_flip_graph_runs_on_the_device_of_its_net(refine):
+    # Every tensor of the answer stage lives on the graph's device: the "meta" device (shapes only)
+    # stands in for a GPU, and any CPU-built constant would fail to mix with it.
+    net = models.build_model("compact", "hybrid", 6).eval()
+    graph = models.ExportGraph(net, torch.randn(6, 14, 3) * 300, torch.rand(6, 14, 2) * 220, top_k=3,
+                               refine=refine, flip=True).eval().to("meta")
+    with torch.no_grad():
+        shapes = [tuple(o.shape) for o in graph(torch.empty(2, 3, 220, 220, device="meta"))]
+    assert shapes == [(2, 3), (2, 3), (2, 3, 14, 3), (2, 3, 14, 2)]
+
+
 @pytest.mark.parametrize("head", ["classifier", "hybrid"])
 def test_test_time_flip_answers_an_image_and_its_mirror_alike(head):
     # With the flip, the answer to the mirrored image is the mirror of the answer to the image.
