@@ -143,7 +143,7 @@ def evaluate(cfg: dict, root: Path) -> None:
         export(cfg, root, scratch, run_name)
         # The held-out real photos (what the model card reports), with the training mean pose beside them.
         run([sys.executable, "-m", "services.train", "eval", "--model", str(scratch), "--baseline",
-             "--shards", str(root / "shards"), "--lsp", str(data / "lspet"),
+             "--baseline-shards", str(root / "shards"), "--lsp", str(data / "lspet"),
              "--include-ids", str(REPO / cfg["synthesis"]["exclude_ids"]),
              "--out", str(root / f"eval_{run_name}.json")])
         if cfg["fit"]["head"] == "hybrid":

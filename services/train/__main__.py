@@ -56,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_eval.add_argument("--model", type=Path, help="model directory (model.onnx + model.json)")
     p_eval.add_argument("--checkpoint", type=Path, help="a checkpoint.pt (or its run directory)")
     p_eval.add_argument("--baseline", action="store_true", help="also the training-set mean pose")
+    p_eval.add_argument("--baseline-shards", type=Path, nargs="+", default=[], metavar="DIR",
+                        help="the shards whose train split gives the mean pose (default: --checkpoint's, "
+                             "else --shards); they are not evaluated on")
     p_eval.add_argument("--mediapipe", action="store_true",
                         help="also MediaPipe BlazePose (needs its own venv: scripts/mediapipe_baseline.sh)")
     p_eval.add_argument("--split", choices=("train", "val", "all"), default="val", help="shard split")
@@ -113,7 +116,7 @@ def _run(name: str, args: dict, command: str) -> int:
         defaults = Settings()
         report = run_eval(
             model_dir=args["model"], checkpoint=args["checkpoint"], baseline=args["baseline"],
-            shards=args.get("shards", defaults.shards), split=args["split"],
+            shards=args.get("shards", defaults.shards), split=args["split"], baseline_shards=args["baseline_shards"],
             val_fraction=args.get("val_fraction", defaults.val_fraction), lsp=args["lsp"],
             include_ids=args["include_ids"], out=args["out"],
             batch_size=args.get("eval_batch_size", defaults.eval_batch_size),

@@ -376,13 +376,15 @@ def _counting_misses(predictor: Predictor, evaluate: Callable[[], dict]) -> dict
 
 def run_eval(model_dir: Path | None = None, checkpoint: Path | None = None, baseline: bool = False,
              shards: Sequence[Path] = (), split: str = "val", val_fraction: float = 0.05,
+             baseline_shards: Sequence[Path] = (),
              lsp: Path | None = None, include_ids: Path | None = None, out: Path | None = None,
              batch_size: int = 32, k: int | None = None, device: str = "auto", mediapipe: bool = False) -> dict:
     """The ``eval`` command: every requested predictor on every requested data set.
 
     Predictors: the ONNX model in ``model_dir``, the torch ``checkpoint``,
-    with ``baseline`` the mean pose of the checkpoint's training split (or of
-    the train split of ``shards`` when no checkpoint is given), and with
+    with ``baseline`` the mean pose of the checkpoint's training split (or,
+    when no checkpoint is given, of the train split of ``baseline_shards``,
+    else of ``shards``), and with
     ``mediapipe`` MediaPipe BlazePose (``MediaPipePredictor``; its summaries
     add "no_detection", the crops where it found no person). Data: the
     ``split`` of ``shards`` and the LSP-format folder ``lsp`` (restricted to
@@ -402,12 +404,13 @@ def run_eval(model_dir: Path | None = None, checkpoint: Path | None = None, base
         if checkpoint is not None:
             mean = load_checkpoint(checkpoint)["mean_pose"]
             predictors.append(MeanPosePredictor(np.asarray(mean["pose_2d"]), np.asarray(mean["pose_3d"])))
-        elif shards:
+        elif baseline_shards or shards:
             from services.train.data import read_labels, resolve_shards
 
-            labels = read_labels(resolve_shards(shards), "train", val_fraction)
+            source = baseline_shards or shards
+            labels = read_labels(resolve_shards(source), "train", val_fraction)
             if not len(labels.ids):
-                raise DataSourceError(str(shards[0]), "no training sample for the mean-pose baseline")
+                raise DataSourceError(str(source[0]), "no training sample for the mean-pose baseline")
             predictors.append(MeanPosePredictor(labels.poses_2d.mean(0), labels.poses_3d.mean(0)))
         else:
             raise InvalidInputError("the mean-pose baseline needs a checkpoint or training shards")

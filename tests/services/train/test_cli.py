@@ -54,3 +54,11 @@ def test_an_invalid_setting_is_refused_before_any_work(toy_shards, tmp_path, cap
     assert main(["fit", "--shards", str(toy_shards), "--run-dir", str(tmp_path), "--batch-size", "0"]) == 2
     assert "batch_size" in capsys.readouterr().err
     assert not (tmp_path / "checkpoint.pt").exists()
+
+
+def test_eval_takes_the_baseline_from_shards_it_does_not_evaluate_on(toy_shards, tmp_path, capsys):
+    out = tmp_path / "eval.json"
+    assert main(["eval", "--baseline", "--baseline-shards", str(toy_shards),
+                 "--lsp", str(REPO / "data" / "sample" / "lspet-sample"), "--out", str(out)]) == 0
+    assert "mean-pose" in capsys.readouterr().out
+    assert list(json.loads(out.read_text())["results"]) == ["lsp:lspet-sample/mean-pose"]

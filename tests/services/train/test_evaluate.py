@@ -163,6 +163,18 @@ def test_run_eval_on_the_in_repo_lsp_sample(trained_run, tmp_path):
     assert 0 < res["pose_2d_px"]["top1"]["all"] < 220
 
 
+def test_the_baseline_can_come_from_shards_it_is_not_evaluated_on(toy_shards):
+    folder = REPO / "data" / "sample" / "lspet-sample"
+    report = evaluate.run_eval(baseline=True, baseline_shards=[toy_shards], lsp=folder)
+    (name,) = report["results"]  # the photos only: no pass over the shards' val split
+    assert name == "lsp:lspet-sample/mean-pose"
+    labels = read_labels(resolve_shards([toy_shards]), "train", 0.05)
+    pool = sources.load_pool([("lsp", folder)], mirror=False)
+    reference = evaluate.evaluate_pool(evaluate.MeanPosePredictor(labels.poses_2d.mean(0), labels.poses_3d.mean(0)),
+                                       pool)
+    assert report["results"][name]["pose_2d_px"] == reference["pose_2d_px"]
+
+
 def test_table_columns_line_up_for_long_names():
     from services.train.evaluate import format_table
 
