@@ -376,9 +376,9 @@ def _counting_misses(predictor: Predictor, evaluate: Callable[[], dict]) -> dict
 
 def run_eval(model_dir: Path | None = None, checkpoint: Path | None = None, baseline: bool = False,
              shards: Sequence[Path] = (), split: str = "val", val_fraction: float = 0.05,
-             baseline_shards: Sequence[Path] = (),
              lsp: Path | None = None, include_ids: Path | None = None, out: Path | None = None,
-             batch_size: int = 32, k: int | None = None, device: str = "auto", mediapipe: bool = False) -> dict:
+             batch_size: int = 32, k: int | None = None, device: str = "auto", mediapipe: bool = False,
+             baseline_shards: Sequence[Path] = ()) -> dict:
     """The ``eval`` command: every requested predictor on every requested data set.
 
     Predictors: the ONNX model in ``model_dir``, the torch ``checkpoint``,

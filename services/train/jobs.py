@@ -37,8 +37,9 @@ def eval_job(**options) -> dict:
 
     paths = ("model_dir", "checkpoint", "lsp", "include_ids", "out")
     options = {k: Path(v) if k in paths and v is not None else v for k, v in options.items()}
-    if "shards" in options:
-        options["shards"] = [Path(s) for s in options["shards"]]
+    for key in ("shards", "baseline_shards"):
+        if key in options:
+            options[key] = [Path(s) for s in options[key]]
     return run_eval(**options)
 
 

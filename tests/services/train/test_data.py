@@ -41,6 +41,7 @@ def test_same_named_shards_of_two_folders_keep_distinct_ids(tmp_path):
     assert len(set(labels.ids)) == len(labels.ids) == 2 * len(data.read_labels(first, split="all").ids)
     assert {i.split("/")[0] for i in labels.ids} == {"shards", "lifted"}
 
+
 def test_corrupt_shards_and_samples_are_skipped_and_counted(tmp_path):
     rng = np.random.default_rng(0)
     good = [make_sample(rng, i % 4, i) for i in range(3)]

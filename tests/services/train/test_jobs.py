@@ -5,6 +5,7 @@ from rq import Queue, SimpleWorker
 
 from services.train import jobs
 from shared.modelcard import load_model_card
+from tests.support import REPO
 
 
 def test_fit_then_export_as_jobs_on_the_train_queue(redis_url, toy_shards, tmp_path):
@@ -24,3 +25,16 @@ def test_fit_then_export_as_jobs_on_the_train_queue(redis_url, toy_shards, tmp_p
     assert export.return_value() == load_model_card(tmp_path / "model")
     assert bad.get_status(refresh=True) == "failed"
     assert "shard directory does not exist" in bad.latest_result().exc_string
+
+
+def test_an_eval_job_takes_its_paths_as_strings(redis_url, toy_shards, tmp_path):
+    conn = redis.Redis.from_url(redis_url)
+    queue = Queue(jobs.QUEUE, connection=conn)
+    sample = REPO / "data" / "sample" / "lspet-sample"
+    job = queue.enqueue(jobs.eval_job, baseline=True, baseline_shards=[str(toy_shards)], lsp=str(sample),
+                        out=str(tmp_path / "eval.json"))
+    SimpleWorker([queue], connection=conn).work(burst=True, logging_level="WARNING")
+
+    assert job.get_status(refresh=True) == "finished", job.latest_result().exc_string
+    assert list(job.return_value()["results"]) == ["lsp:lspet-sample/mean-pose"]
+    assert (tmp_path / "eval.json").exists()
