@@ -401,13 +401,13 @@ def run_eval(model_dir: Path | None = None, checkpoint: Path | None = None, base
     if checkpoint is not None:
         predictors.append(TorchPredictor.from_checkpoint(checkpoint, device=str(resolve_device(device))))
     if baseline:
+        source = baseline_shards or shards  # without a checkpoint, the shards that give the mean pose
         if checkpoint is not None:
             mean = load_checkpoint(checkpoint)["mean_pose"]
             predictors.append(MeanPosePredictor(np.asarray(mean["pose_2d"]), np.asarray(mean["pose_3d"])))
-        elif baseline_shards or shards:
+        elif source:
             from services.train.data import read_labels, resolve_shards
 
-            source = baseline_shards or shards
             labels = read_labels(resolve_shards(source), "train", val_fraction)
             if not len(labels.ids):
                 raise DataSourceError(str(source[0]), "no training sample for the mean-pose baseline")
