@@ -1,6 +1,6 @@
 """The default model's recipe: synthesise, fit, evaluate on held-out real photos, export.
 
-    python -m recipes.default.recipe [synth|fit|lift|finetune|eval|export|regressor|all] [--root DIR]
+    python -m recipes.default.recipe [synth|fit|lift|finetune|eval|export|regressor|all|sweep] [--root DIR]
 
 Steps:
 - ``synth``: the synthetic training set (paper section 3), shards in ROOT/shards.
@@ -16,10 +16,14 @@ Steps:
   with its class means alone) and on the synthetic validation split.
 - ``export``: the run named by config ``ship`` to models/default/.
 - ``regressor``: the holistic regressor baseline (synthetic images alone).
+- ``sweep`` (not part of ``all``; after ``synth``): K and the architecture
+  compared on the held-out real photos, each candidate of config ``sweep``
+  through both stages at a short budget, in ROOT/sweep (``sweep``).
 
 Every step is resumable: ``synth`` and ``lift`` keep complete shards and
 write the missing ones, ``fit`` and ``finetune`` continue from their last
-checkpoint, ``eval`` and ``export`` are cheap and simply run again. The steps
+checkpoint, ``eval`` and ``export`` are cheap and simply run again (``sweep``
+is made of these and resumes the same way). The steps
 write under --root (default var/recipes/default); ``export`` writes
 models/default/.
 
@@ -64,8 +68,10 @@ def synth(cfg: dict, root: Path) -> None:
          "--shard-size", str(s["shard_size"]), "--workers", str(s["workers"]), "--out", str(root / "shards")])
 
 
-def fit(cfg: dict, root: Path, run_name: str = "train", overrides: dict | None = None) -> None:
-    run_dir = root / run_name
+def fit(cfg: dict, root: Path, run_dir: Path | None = None, overrides: dict | None = None) -> None:
+    """A run of config ``fit`` (plus ``overrides``) on ROOT/shards in ``run_dir`` (default ROOT/train),
+    or its resumption where ``run_dir`` holds a checkpoint."""
+    run_dir = run_dir or root / "train"
     cmd = [sys.executable, "-m", "services.train", "fit"]
     if (run_dir / "checkpoint.pt").exists():
         cmd += ["--resume", "--run-dir", str(run_dir)]
@@ -76,29 +82,36 @@ def fit(cfg: dict, root: Path, run_name: str = "train", overrides: dict | None =
     run(cmd)
 
 
-def lift(cfg: dict, root: Path) -> None:
-    data = (REPO / cfg["data"]).resolve()
+def lift(cfg: dict, root: Path, base: Path | None = None) -> None:
+    """The pool photos labelled with BASE/train's classes, in BASE/lifted (BASE: default ROOT)."""
+    base, data = base or root, (REPO / cfg["data"]).resolve()
     run([sys.executable, "-m", "services.train", "lift", "--images", *with_data(cfg["synthesis"]["images"], data),
-         "--classes", str(root / "train"), "--exclude-ids", str(REPO / cfg["synthesis"]["exclude_ids"]),
-         "--shard-size", str(cfg["lift"]["shard_size"]), "--out", str(root / "lifted")])
+         "--classes", str(base / "train"), "--exclude-ids", str(REPO / cfg["synthesis"]["exclude_ids"]),
+         "--shard-size", str(cfg["lift"]["shard_size"]), "--out", str(base / "lifted")])
 
 
-def finetune(cfg: dict, root: Path) -> None:
-    """``fit``'s run trained further on the lifted real photos and the first few synthetic shards."""
-    f = dict(cfg["finetune"])
+def finetune(cfg: dict, root: Path, base: Path | None = None, overrides: dict | None = None) -> None:
+    """BASE/train trained further on BASE/lifted and the first few synthetic shards, in BASE/finetune."""
+    base, f = base or root, dict(cfg["finetune"])
     synthetic = sorted((root / "shards").glob("shard-*.tar"))[:f.pop("synthetic_shards")]
-    fit(cfg, root, "finetune", {**f, "init_from": root / "train", "shards": [root / "lifted", *synthetic]})
+    fit(cfg, root, base / "finetune",
+        {**f, **(overrides or {}), "init_from": base / "train", "shards": [base / "lifted", *synthetic]})
+
+
+def eval_real(cfg: dict, model: Path, out: Path, *options: str) -> None:
+    """``model`` (a model folder) on the held-out real photos, results in ``out``."""
+    run([sys.executable, "-m", "services.train", "eval", "--model", str(model), *options,
+         "--lsp", str((REPO / cfg["data"]).resolve() / "lspet"),
+         "--include-ids", str(REPO / cfg["synthesis"]["exclude_ids"]), "--out", str(out)])
 
 
 def regressor(cfg: dict, root: Path) -> None:
     """The holistic regressor baseline: same data and backbone, fit, export and evaluated on real photos."""
-    fit(cfg, root, "train_regressor", cfg["regressor"])
+    fit(cfg, root, root / "train_regressor", cfg["regressor"])
     model = root / "model_regressor"
     run([sys.executable, "-m", "services.train", "export", "--checkpoint", str(root / "train_regressor"),
          "--out", str(model)])
-    run([sys.executable, "-m", "services.train", "eval", "--model", str(model),
-         "--lsp", str((REPO / cfg["data"]).resolve() / "lspet"),
-         "--include-ids", str(REPO / cfg["synthesis"]["exclude_ids"]), "--out", str(root / "eval_regressor.json")])
+    eval_real(cfg, model, root / "eval_regressor.json")
 
 
 REPRODUCE = ["python -m scripts.make_sample_data  # the 500 held-out validation ids",
@@ -119,12 +132,13 @@ def card_metrics(root: Path, run_name: str) -> Path:
     return path
 
 
-def export(cfg: dict, root: Path, out: Path, run_name: str, refine: bool = True) -> None:
-    """Export a run to ``out`` (with the test-time flip when config ``flip_test`` says so);
+def export(cfg: dict, checkpoint: Path, out: Path, model_id: str, metrics: Path | None = None,
+           refine: bool = True) -> None:
+    """Export the run ``checkpoint`` to ``out`` (with the test-time flip when config ``flip_test`` says so);
     ``refine=False``: a hybrid run's class means alone (id suffix -class-means)."""
-    model_id = cfg["model_ids"][run_name] + ("" if refine else "-class-means")
-    run([sys.executable, "-m", "services.train", "export", "--checkpoint", str(root / run_name),
-         "--out", str(out), "--model-id", model_id, "--metrics", str(card_metrics(root, run_name)),
+    model_id += "" if refine else "-class-means"
+    run([sys.executable, "-m", "services.train", "export", "--checkpoint", str(checkpoint),
+         "--out", str(out), "--model-id", model_id, *(["--metrics", str(metrics)] if metrics else []),
          *([] if refine else ["--no-refine"]), *(["--flip-test"] if cfg.get("flip_test") else [])])
     # The card names the commands that reproduce this model, beside the training command it records.
     card_path = out / "model.json"
@@ -133,47 +147,96 @@ def export(cfg: dict, root: Path, out: Path, run_name: str, refine: bool = True)
     card_path.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
 
 
+def export_run(cfg: dict, root: Path, out: Path, run_name: str, refine: bool = True) -> None:
+    """One of the recipe's RUNS to ``out``, its card carrying the run's metrics (``card_metrics``)."""
+    export(cfg, root / run_name, out, cfg["model_ids"][run_name], card_metrics(root, run_name), refine)
+
+
 def evaluate(cfg: dict, root: Path) -> None:
-    data = (REPO / cfg["data"]).resolve()
     for run_name in RUNS:
         if not (root / run_name / "checkpoint.pt").exists():
             continue
         # Export to a scratch folder first: what ships (the ONNX graph) is what is measured.
         scratch = root / f"model_{run_name}"
-        export(cfg, root, scratch, run_name)
+        export_run(cfg, root, scratch, run_name)
         # The held-out real photos (what the model card reports), with the training mean pose beside them.
-        run([sys.executable, "-m", "services.train", "eval", "--model", str(scratch), "--baseline",
-             "--baseline-shards", str(root / "shards"), "--lsp", str(data / "lspet"),
-             "--include-ids", str(REPO / cfg["synthesis"]["exclude_ids"]),
-             "--out", str(root / f"eval_{run_name}.json")])
+        eval_real(cfg, scratch, root / f"eval_{run_name}.json", "--baseline", "--baseline-shards", str(root / "shards"))
         if cfg["fit"]["head"] == "hybrid":
             # The same network answering with its class means alone: what the 2D branch adds.
-            export(cfg, root, root / f"model_{run_name}_classes", run_name, refine=False)
-            run([sys.executable, "-m", "services.train", "eval", "--model", str(root / f"model_{run_name}_classes"),
-                 "--lsp", str(data / "lspet"), "--include-ids", str(REPO / cfg["synthesis"]["exclude_ids"]),
-                 "--out", str(root / f"eval_{run_name}_classes.json")])
+            export_run(cfg, root, root / f"model_{run_name}_classes", run_name, refine=False)
+            eval_real(cfg, root / f"model_{run_name}_classes", root / f"eval_{run_name}_classes.json")
         # The synthetic validation split (MoCap poses held out of training), for comparison.
         run([sys.executable, "-m", "services.train", "eval", "--model", str(scratch),
              "--shards", str(root / "shards"), "--split", "val",
              "--out", str(root / f"eval_{run_name}_synthetic.json")])
 
 
+def short_budget(steps: int) -> dict:
+    """fit overrides for a sweep run of ``steps`` steps: the whole cosine schedule, 10 % warm-up, one validation."""
+    return {"max_steps": steps, "decay_steps": steps, "warmup_steps": max(1, steps // 10), "eval_every": steps,
+            "checkpoint_every": max(1, steps // 2)}
+
+
+def real_error(path: Path, which: str = "top1") -> float:
+    """The 13-joint 2D error (px) of the model evaluated in the eval results file ``path``."""
+    (result,) = json.loads(path.read_text())["results"].values()
+    return result["pose_2d_px"][which]["all"]
+
+
+def sweep(cfg: dict, root: Path) -> list[dict]:
+    """K and the architecture, chosen on the held-out real photos (config ``sweep``).
+
+    Each candidate (arch, K) goes through both stages, ``fit`` then ``lift`` and ``finetune``, at a short
+    budget of steps (a candidate may set its own: the same wall-clock for a slower network), in
+    ROOT/sweep/NAME, and is exported as the recipe ships it and evaluated on the held-out photos, with its
+    class means alone beside it. Resumable like the steps it is made of (a finished evaluation is kept).
+    Writes ROOT/sweep/summary.json and returns its rows, the lowest top-1 error first.
+    """
+    s = cfg["sweep"]
+    rows = []
+    for cand in s["candidates"]:
+        base = root / "sweep" / cand["name"]
+        model = {"arch": cand["arch"], "num_classes": cand["num_classes"]}
+        steps = (cand.get("fit_steps", s["fit_steps"]), cand.get("finetune_steps", s["finetune_steps"]))
+        fit(cfg, root, base / "train", {**model, **short_budget(steps[0])})
+        lift(cfg, root, base)
+        finetune(cfg, root, base, {**model, **short_budget(steps[1])})
+        for refine, name in ((True, "eval.json"), (False, "eval_classes.json")):
+            if not (base / name).exists():
+                folder = base / ("model" if refine else "model_classes")
+                export(cfg, base / "finetune", folder, f"sweep-{cand['name']}", refine=refine)
+                eval_real(cfg, folder, base / name)
+        rows.append({**cand, "fit_steps": steps[0], "finetune_steps": steps[1],
+                     "top1_px": real_error(base / "eval.json"),
+                     "class_means_top1_px": real_error(base / "eval_classes.json"),
+                     "class_means_best_of_k_px": real_error(base / "eval_classes.json", "oracle")})
+    rows.sort(key=lambda r: r["top1_px"])
+    (root / "sweep" / "summary.json").write_text(json.dumps(rows, indent=1) + "\n")
+    print("candidate | steps (fit + finetune) | top-1 px | class means top-1 px | class means best-of-k px")
+    for r in rows:
+        print(f"{r['name']} | {r['fit_steps']} + {r['finetune_steps']} | {r['top1_px']:.1f} | "
+              f"{r['class_means_top1_px']:.1f} | {r['class_means_best_of_k_px']:.1f}")
+    return rows
+
+
 STEPS = ("synth", "fit", "lift", "finetune", "eval", "export", "regressor")
+#: Steps that ``all`` leaves out.
+EXTRA_STEPS = ("sweep",)
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("step", nargs="?", default="all", choices=(*STEPS, "all"))
+    parser.add_argument("step", nargs="?", default="all", choices=(*STEPS, *EXTRA_STEPS, "all"))
     parser.add_argument("--root", type=Path, default=REPO / "var" / "recipes" / "default")
     args = parser.parse_args(argv)
     cfg = json.loads(CONFIG.read_text())
     root = args.root.resolve()
     for step in STEPS if args.step == "all" else (args.step,):
         if step == "export":
-            export(cfg, root, MODEL_DIR, cfg["ship"])
+            export_run(cfg, root, MODEL_DIR, cfg["ship"])
         else:
             {"synth": synth, "fit": fit, "lift": lift, "finetune": finetune, "eval": evaluate,
-             "regressor": regressor}[step](cfg, root)
+             "regressor": regressor, "sweep": sweep}[step](cfg, root)
 
 
 if __name__ == "__main__":

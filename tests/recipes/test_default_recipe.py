@@ -48,9 +48,83 @@ def test_exports_pass_the_flip_and_the_class_means_variant(tmp_path, commands, f
     for name in ("model", "classes"):  # what the (not run) export command would have written
         (tmp_path / name).mkdir()
         (tmp_path / name / "model.json").write_text('{"training": {}}')
-    recipe.export(cfg, tmp_path, tmp_path / "model", "finetune")
-    recipe.export(cfg, tmp_path, tmp_path / "classes", "finetune", refine=False)
+    recipe.export_run(cfg, tmp_path, tmp_path / "model", "finetune")
+    recipe.export_run(cfg, tmp_path, tmp_path / "classes", "finetune", refine=False)
     shipped, classes = (vars(build_parser().parse_args(c)) for c in commands)
     assert shipped["flip"] is classes["flip"] is flip_test
     assert shipped["refine"] and not classes["refine"]
+    assert shipped["checkpoint"] == tmp_path / "finetune" and shipped["model_id"] == cfg["model_ids"]["finetune"]
     assert classes["model_id"] == shipped["model_id"] + "-class-means"
+    assert shipped["metrics"] == classes["metrics"] == tmp_path / "card_metrics_finetune.json"
+    for name in ("model", "classes"):
+        assert json.loads((tmp_path / name / "model.json").read_text())["training"]["reproduce"] == recipe.REPRODUCE
+
+
+SWEEP = {"fit_steps": 40, "finetune_steps": 30, "candidates": [
+    {"name": "compact-k500", "arch": "compact", "num_classes": 500},
+    {"name": "alexnet-k1000", "arch": "alexnet", "num_classes": 1000, "fit_steps": 5, "finetune_steps": 4}]}
+#: The 13-joint top-1 error the stand-in evaluation gives each exported model folder (px); best of k: 5 px less.
+ERRORS = {"model": {"compact-k500": 33.0, "alexnet-k1000": 31.0}, "model_classes": {"compact-k500": 41.0,
+                                                                                       "alexnet-k1000": 45.0}}
+
+
+def test_sweep_takes_each_candidate_through_both_stages_and_ranks_them_on_the_real_photos(tmp_path, monkeypatch):
+    cfg = {**json.loads(recipe.CONFIG.read_text()), "sweep": SWEEP}
+    (tmp_path / "shards").mkdir()
+    for i in range(8):
+        (tmp_path / "shards" / f"shard-{i:05d}.tar").write_bytes(b"")
+    ran = []
+
+    def run(cmd):  # parse every command as the CLI would; an export writes its card, an eval its results
+        args = vars(build_parser().parse_args(cmd[3:]))
+        ran.append(args)
+        if args["command"] == "export":
+            args["out"].mkdir(parents=True)
+            (args["out"] / "model.json").write_text('{"training": {}}')
+        if args["command"] == "eval":
+            error = ERRORS[args["model"].name][args["model"].parent.name]
+            pose = {"top1": {"all": error}, "oracle": {"all": error - 5.0}}
+            args["out"].write_text(json.dumps({"results": {f"lsp:lspet/onnx:{args['model']}": {"pose_2d_px": pose}}}))
+
+    monkeypatch.setattr(recipe, "run", run)
+    rows = recipe.sweep(cfg, tmp_path)
+    assert [r["name"] for r in rows] == ["alexnet-k1000", "compact-k500"]  # the lowest top-1 error first
+    assert rows[0] | {"top1_px": 31.0, "class_means_top1_px": 45.0, "class_means_best_of_k_px": 40.0} == rows[0]
+    assert (rows[0]["fit_steps"], rows[0]["finetune_steps"], rows[1]["fit_steps"]) == (5, 4, 40)
+    assert json.loads((tmp_path / "sweep" / "summary.json").read_text()) == rows
+
+    assert [a["command"] for a in ran] == ["fit", "lift", "fit", "export", "eval", "export", "eval"] * 2
+    for cand, steps, commands in zip(SWEEP["candidates"], ((40, 30), (5, 4)), (ran[:7], ran[7:])):
+        base = tmp_path / "sweep" / cand["name"]
+        train, lifted, tune, shipped, _, classes, _ = commands
+        for run_args, run_dir, n in ((train, base / "train", steps[0]), (tune, base / "finetune", steps[1])):
+            assert run_args["run_dir"] == run_dir and run_args["arch"] == cand["arch"]
+            assert run_args["num_classes"] == cand["num_classes"]
+            assert run_args["max_steps"] == run_args["decay_steps"] == run_args["eval_every"] == n
+            assert run_args["warmup_steps"] == max(1, n // 10)
+        assert train["shards"] == [tmp_path / "shards"] and train["roll_prob"] == cfg["fit"]["roll_prob"]
+        assert lifted["classes"] == base / "train" and lifted["out"] == base / "lifted"
+        assert tune["init_from"] == base / "train" and tune["shards"][0] == base / "lifted"
+        assert tune["lr"] == cfg["finetune"]["lr"] and tune["pose_2d_weight"] == cfg["finetune"]["pose_2d_weight"]
+        assert len(tune["shards"]) == 1 + cfg["finetune"]["synthetic_shards"]
+        assert shipped["checkpoint"] == classes["checkpoint"] == base / "finetune"
+        assert shipped["refine"] and not classes["refine"] and shipped["flip"] is cfg["flip_test"]
+
+    # Run again over finished runs: the runs resume (and stop at once), the evaluations are kept.
+    for cand in SWEEP["candidates"]:
+        for run_name in ("train", "finetune"):
+            (tmp_path / "sweep" / cand["name"] / run_name).mkdir(parents=True)
+            (tmp_path / "sweep" / cand["name"] / run_name / "checkpoint.pt").write_bytes(b"")
+    ran.clear()
+    assert recipe.sweep(cfg, tmp_path) == rows
+    assert [a["command"] for a in ran] == ["fit", "lift", "fit"] * 2
+    assert all(a["resume"] for a in ran if a["command"] == "fit")
+
+
+def test_the_sweep_is_a_step_of_its_own_and_its_candidates_are_named_once():
+    cfg = json.loads(recipe.CONFIG.read_text())
+    assert "sweep" in recipe.EXTRA_STEPS and "sweep" not in recipe.STEPS
+    names = [c["name"] for c in cfg["sweep"]["candidates"]]
+    assert len(set(names)) == len(names)
+    assert {"arch": cfg["fit"]["arch"], "num_classes": cfg["fit"]["num_classes"]} in [
+        {k: c[k] for k in ("arch", "num_classes")} for c in cfg["sweep"]["candidates"]]
