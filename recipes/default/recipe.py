@@ -140,16 +140,17 @@ def export(cfg: dict, checkpoint: Path, out: Path, model_id: str, metrics: Path 
     run([sys.executable, "-m", "services.train", "export", "--checkpoint", str(checkpoint),
          "--out", str(out), "--model-id", model_id, *(["--metrics", str(metrics)] if metrics else []),
          *([] if refine else ["--no-refine"]), *(["--flip-test"] if cfg.get("flip_test") else [])])
+
+
+def export_run(cfg: dict, root: Path, out: Path, run_name: str, refine: bool = True) -> None:
+    """One of the recipe's RUNS to ``out``, its card carrying the run's metrics (``card_metrics``) and the
+    commands that reproduce it (``REPRODUCE``; a sweep candidate's card does not: ``all`` does not make it)."""
+    export(cfg, root / run_name, out, cfg["model_ids"][run_name], card_metrics(root, run_name), refine)
     # The card names the commands that reproduce this model, beside the training command it records.
     card_path = out / "model.json"
     card = json.loads(card_path.read_text())
     card["training"]["reproduce"] = REPRODUCE
     card_path.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
-
-
-def export_run(cfg: dict, root: Path, out: Path, run_name: str, refine: bool = True) -> None:
-    """One of the recipe's RUNS to ``out``, its card carrying the run's metrics (``card_metrics``)."""
-    export(cfg, root / run_name, out, cfg["model_ids"][run_name], card_metrics(root, run_name), refine)
 
 
 def evaluate(cfg: dict, root: Path) -> None:
@@ -177,10 +178,10 @@ def short_budget(steps: int) -> dict:
             "checkpoint_every": max(1, steps // 2)}
 
 
-def real_error(path: Path, which: str = "top1") -> float:
-    """The 13-joint 2D error (px) of the model evaluated in the eval results file ``path``."""
+def real_errors(path: Path) -> dict[str, float]:
+    """{"top1", "oracle"}: the 13-joint 2D errors (px) of the one model evaluated in the eval results ``path``."""
     (result,) = json.loads(path.read_text())["results"].values()
-    return result["pose_2d_px"][which]["all"]
+    return {which: groups["all"] for which, groups in result["pose_2d_px"].items()}
 
 
 def sweep(cfg: dict, root: Path) -> list[dict]:
@@ -206,10 +207,9 @@ def sweep(cfg: dict, root: Path) -> list[dict]:
                 folder = base / ("model" if refine else "model_classes")
                 export(cfg, base / "finetune", folder, f"sweep-{cand['name']}", refine=refine)
                 eval_real(cfg, folder, base / name)
-        rows.append({**cand, "fit_steps": steps[0], "finetune_steps": steps[1],
-                     "top1_px": real_error(base / "eval.json"),
-                     "class_means_top1_px": real_error(base / "eval_classes.json"),
-                     "class_means_best_of_k_px": real_error(base / "eval_classes.json", "oracle")})
+        shipped, classes = real_errors(base / "eval.json"), real_errors(base / "eval_classes.json")
+        rows.append({**cand, "fit_steps": steps[0], "finetune_steps": steps[1], "top1_px": shipped["top1"],
+                     "class_means_top1_px": classes["top1"], "class_means_best_of_k_px": classes["oracle"]})
     rows.sort(key=lambda r: r["top1_px"])
     (root / "sweep" / "summary.json").write_text(json.dumps(rows, indent=1) + "\n")
     print("candidate | steps (fit + finetune) | top-1 px | class means top-1 px | class means best-of-k px")
