@@ -19,6 +19,22 @@ def test_compact_model_size_for_cpu_serving():
     assert 1e6 < n < 3e6
 
 
+def test_compact_is_channels_last_and_computes_what_a_contiguous_copy_does():
+    torch.manual_seed(0)
+    net = models.build_model("compact", "hybrid", num_classes=7).eval()
+    convs = [m.weight for m in net.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert convs and all(w.is_contiguous(memory_format=torch.channels_last) for w in convs)
+    # The same weights in the default layout (PoseNet as constructed, before build_model moves it) agree.
+    plain = models.PoseNet("compact", "hybrid", 7).eval()
+    plain.load_state_dict(net.state_dict())
+    assert all(m.weight.is_contiguous() for m in plain.modules() if isinstance(m, torch.nn.Conv2d))
+    x = torch.rand(2, 3, 220, 220) * 255
+    with torch.no_grad():
+        assert torch.allclose(net(x), plain(x), rtol=1e-4, atol=1e-3)
+    alexnet = models.build_model("alexnet", "classifier", num_classes=7)
+    assert all(m.weight.is_contiguous() for m in alexnet.modules() if isinstance(m, torch.nn.Conv2d))
+
+
 def test_normalisation_is_inside_the_net():
     net = models.build_model("compact", "classifier", 3)
     x = torch.tensor(models.IMAGE_MEAN).view(1, 3, 1, 1).expand(1, 3, 4, 4)
