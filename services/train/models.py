@@ -202,10 +202,10 @@ def build_model(arch: str, head: str = "classifier", num_classes: int = 5000) ->
     """The one constructor of every model (see the module docstring).
 
     ``compact`` keeps its convolution weights channels-last: oneDNN's CPU
-    convolutions train about 9 % faster per step that way (2-core x86 VM,
-    batch 64); AlexNet's local response normalisation runs slower in that
-    layout, so it stays contiguous. The layout changes no value beyond float
-    rounding, and checkpoints load into either layout.
+    convolutions train 4-11 % more images/s that way (benchmarks/train_bench.py,
+    2-core x86 VM, batch 64). AlexNet stays contiguous: with its local response
+    normalisation it trained slower channels-last. The layout changes no value
+    beyond float rounding, and checkpoints load into either layout.
     """
     net = PoseNet(arch, head, num_classes)
     return net.to(memory_format=torch.channels_last) if arch == "compact" else net

@@ -1,0 +1,105 @@
+"""A hybrid model on the held-out real photos under warped variants of each crop.
+
+    python benchmarks/crop_variants.py
+    python benchmarks/crop_variants.py --model-dir models/default --lsp ../shared/data/lspet \\
+        --include-ids recipes/default/val_ids.json
+
+Each held-out photo is cut out with the DESIGN box (1.4 x the joints'
+extent, 220 px, as ``services.train eval`` does), then warped about the
+crop's centre: zoomed by a scale s (s < 1 shrinks the person, black beyond
+the crop) and/or shifted by (dx, dy) px. The model's 2D pose of a variant is
+mapped back through the inverse warp, so every error is in px of the 1.4
+box's 220 frame and the rows compare. Two tables:
+- crop size: one variant per crop, as if the box were 1.4 / s times the
+  joints' extent (what a user's looser or tighter crop costs);
+- test-time augmentation: the 2D poses of several variants averaged.
+2D error over the 13 joints, per group as in the paper's Table 4. Only the
+hybrid head: its hypotheses share one 2D pose, so averaging them is sound.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run as a script: make the repo's packages importable
+    sys.path.insert(0, str(REPO))
+
+from services.train.evaluate import OnnxPredictor, Predictor, evaluate_pool  # noqa: E402
+from shared.camera import CROP_SIZE, apply_affine  # noqa: E402
+from shared.sources import load_pool, read_id_list  # noqa: E402
+
+#: (scale, dx px, dy px) variants.
+CROP_SIZES = ((1.0, 0, 0), (0.7, 0, 0), (0.8, 0, 0), (0.9, 0, 0), (1.1, 0, 0), (1.25, 0, 0))
+ZOOMS = ((1.0, 0, 0), (0.9, 0, 0), (1.1, 0, 0))
+SHIFTS = ((1.0, 0, 0), (1.0, 8, 0), (1.0, -8, 0), (1.0, 0, 8), (1.0, 0, -8))
+AUGMENTATIONS = {"as given": ZOOMS[:1], "zoom 0.9 / 1 / 1.1": ZOOMS, "shift 8 px, five positions": SHIFTS,
+                 "zoom and shift, seven": ZOOMS + SHIFTS[1:]}
+GROUPS = ("feet", "knees", "hips", "hands", "elbows", "shoulders", "head", "all")
+
+
+def variant_affine(scale: float, dx: float = 0.0, dy: float = 0.0, size: int = CROP_SIZE) -> np.ndarray:
+    """(2, 3) affine of a size x size crop: zoom by ``scale`` about its centre, then shift by (dx, dy) px."""
+    c = size / 2.0
+    return np.array([[scale, 0.0, c * (1.0 - scale) + dx], [0.0, scale, c * (1.0 - scale) + dy]])
+
+
+class VariantPredictor:
+    """A predictor answering with the mean 2D pose of warped variants of each crop (mapped back)."""
+
+    def __init__(self, base: Predictor, variants: tuple[tuple[float, float, float], ...]) -> None:
+        self.base, self.name, self.top_k = base, f"{base.name}+{len(variants)} variants", base.top_k
+        self.affines = [variant_affine(*v) for v in variants]
+
+    def predict(self, images: np.ndarray) -> dict[str, np.ndarray]:
+        """images (B, 3, 220, 220) float32 RGB 0..255 -> the base's answers, poses_2d averaged over the variants."""
+        outs, poses = None, []
+        for affine in self.affines:
+            warped = np.stack([cv2.warpAffine(im.transpose(1, 2, 0), affine, (CROP_SIZE, CROP_SIZE),
+                                              flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+                               for im in images]).transpose(0, 3, 1, 2)
+            out = self.base.predict(warped)
+            if outs is None:
+                outs = out
+            poses.append(apply_affine(out["poses_2d"], cv2.invertAffineTransform(affine)))
+        return {**outs, "poses_2d": np.mean(poses, axis=0).astype(np.float32)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model-dir", type=Path, default=REPO / "models" / "default")
+    parser.add_argument("--lsp", type=Path, default=REPO.parent / "shared" / "data" / "lspet")
+    parser.add_argument("--include-ids", type=Path, default=REPO / "recipes" / "default" / "val_ids.json")
+    args = parser.parse_args()
+    base = OnnxPredictor(args.model_dir)
+    if base.card["head"] != "hybrid":
+        parser.error(f"{args.model_dir} is a {base.card['head']!r} model; this study needs the hybrid head")
+    pool = load_pool([("lsp", args.lsp)], mirror=False)
+    ids = read_id_list(args.include_ids)
+
+    def errors(variants) -> dict[str, float]:
+        summary = evaluate_pool(VariantPredictor(base, variants), pool, ids)
+        return {"samples": summary["samples"], **summary["pose_2d_px"]["top1"]}
+
+    head = f"{'':<34}{'n':>5}" + "".join(f"{g:>10}" for g in GROUPS)
+    tables: dict[str, dict] = {}
+    for title, rows in (("crop size: one variant per crop", {f"box {1.4 / s:.2f} x extent (s = {s})": [(s, dx, dy)]
+                                                               for s, dx, dy in CROP_SIZES}),
+                        ("test-time augmentation: variants averaged", AUGMENTATIONS)):
+        print(f"{base.name}: {title}\n{head}\n{'-' * len(head)}", flush=True)
+        tables[title] = {}
+        for name, variants in rows.items():
+            e = tables[title][name] = errors(tuple(variants))
+            print(f"{name:<34}{e['samples']:>5}" + "".join(f"{e[g]:>10.2f}" for g in GROUPS), flush=True)
+        print()
+    print(json.dumps({"model": base.name, "tables": tables}))
+
+
+if __name__ == "__main__":
+    main()
