@@ -31,8 +31,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as a script: make the repo's packages importable
     sys.path.insert(0, str(REPO))
 
-from services.train.evaluate import OnnxPredictor, Predictor, evaluate_pool  # noqa: E402
-from shared.camera import CROP_SIZE, apply_affine  # noqa: E402
+from services.train.evaluate import OnnxPredictor, Predictor, evaluate_pool, format_table  # noqa: E402
+from shared.camera import BOX_SCALE, CROP_SIZE, apply_affine  # noqa: E402
 from shared.sources import load_pool, read_id_list  # noqa: E402
 
 #: (scale, dx px, dy px) variants.
@@ -41,7 +41,6 @@ ZOOMS = ((1.0, 0, 0), (0.9, 0, 0), (1.1, 0, 0))
 SHIFTS = ((1.0, 0, 0), (1.0, 8, 0), (1.0, -8, 0), (1.0, 0, 8), (1.0, 0, -8))
 AUGMENTATIONS = {"as given": ZOOMS[:1], "zoom 0.9 / 1 / 1.1": ZOOMS, "shift 8 px, five positions": SHIFTS,
                  "zoom and shift, seven": ZOOMS + SHIFTS[1:]}
-GROUPS = ("feet", "knees", "hips", "hands", "elbows", "shoulders", "head", "all")
 
 
 def variant_affine(scale: float, dx: float = 0.0, dy: float = 0.0, size: int = CROP_SIZE) -> np.ndarray:
@@ -83,21 +82,13 @@ def main() -> None:
     pool = load_pool([("lsp", args.lsp)], mirror=False)
     ids = read_id_list(args.include_ids)
 
-    def errors(variants) -> dict[str, float]:
-        summary = evaluate_pool(VariantPredictor(base, variants), pool, ids)
-        return {"samples": summary["samples"], **summary["pose_2d_px"]["top1"]}
-
-    head = f"{'':<34}{'n':>5}" + "".join(f"{g:>10}" for g in GROUPS)
+    crop_sizes = {f"box {BOX_SCALE / s:.2f} x extent (s = {s})": ((s, dx, dy),) for s, dx, dy in CROP_SIZES}
     tables: dict[str, dict] = {}
-    for title, rows in (("crop size: one variant per crop", {f"box {1.4 / s:.2f} x extent (s = {s})": [(s, dx, dy)]
-                                                               for s, dx, dy in CROP_SIZES}),
+    for title, rows in (("crop size: one variant per crop", crop_sizes),
                         ("test-time augmentation: variants averaged", AUGMENTATIONS)):
-        print(f"{base.name}: {title}\n{head}\n{'-' * len(head)}", flush=True)
-        tables[title] = {}
-        for name, variants in rows.items():
-            e = tables[title][name] = errors(tuple(variants))
-            print(f"{name:<34}{e['samples']:>5}" + "".join(f"{e[g]:>10.2f}" for g in GROUPS), flush=True)
-        print()
+        tables[title] = {name: evaluate_pool(VariantPredictor(base, variants), pool, ids)
+                         for name, variants in rows.items()}
+        print(f"{base.name}: {title}\n{format_table(tables[title])}\n", flush=True)
     print(json.dumps({"model": base.name, "tables": tables}))
 
 
