@@ -2,10 +2,14 @@
 
     python benchmarks/train_bench.py
     python benchmarks/train_bench.py --steps 5 --batch-size 16 --num-classes 5000 --threads 2
+    python benchmarks/train_bench.py --archs compact --precision fp32 bf16
 
 Per (architecture, head):
 - training images/s: AdamW steps (forward, loss, backward, update) on
   random 220x220 batches, after one untimed step; torch uses --threads.
+  One column per --precision (``Settings.precision``: fp32, or the forward
+  pass under bfloat16 autocast; bf16 is fast only where the CPU has
+  AVX-512 BF16 or AMX, which the header line reports).
 - the data path: images/s of ``ShardStream`` decoding and augmenting a toy
   shard set (one process, no DataLoader workers), shared by every model.
 - ONNX inference: ``ExportGraph`` (softmax, top-k, class-mean gather) exported
@@ -37,14 +41,14 @@ import torch  # noqa: E402
 
 from services.train.data import Augment, ShardStream, resolve_shards  # noqa: E402
 from services.train.export import export_onnx  # noqa: E402
-from services.train.fit import batch_loss  # noqa: E402
+from services.train.fit import batch_loss, resolve_precision  # noqa: E402
 from services.train.models import ExportGraph, build_model  # noqa: E402
 from scripts.toydata import write_toy_shards  # noqa: E402
 
 MODELS = tuple((arch, head) for arch in ("compact", "alexnet") for head in ("classifier", "hybrid", "regressor"))
 
 
-def train_speed(arch: str, head: str, k: int, batch: int, steps: int) -> float:
+def train_speed(arch: str, head: str, k: int, batch: int, steps: int, precision: str = "fp32") -> float:
     torch.manual_seed(0)
     net = build_model(arch, head, k).train()
     opt = torch.optim.AdamW(net.parameters(), lr=1e-4)
@@ -54,7 +58,8 @@ def train_speed(arch: str, head: str, k: int, batch: int, steps: int) -> float:
     times = []
     for i in range(steps + 1):
         start = time.perf_counter()
-        loss, _ = batch_loss(net, head, data, torch.device("cpu"))
+        loss, _ = batch_loss(net, head, data, torch.device("cpu"),
+                             autocast=resolve_precision(precision, torch.device("cpu")))
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -105,6 +110,8 @@ def main() -> None:
     parser.add_argument("--num-classes", type=int, default=5000, help="K (paper: 5000)")
     parser.add_argument("--threads", type=int, default=2, help="torch and onnxruntime threads")
     parser.add_argument("--archs", nargs="+", default=["compact", "alexnet"])
+    parser.add_argument("--precision", nargs="+", default=["fp32"], choices=["fp32", "bf16"],
+                        help="training arithmetic, one column each")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore")
@@ -115,22 +122,26 @@ def main() -> None:
             if arch not in args.archs:
                 continue
             params = sum(p.numel() for p in build_model(arch, head, args.num_classes).parameters())
-            row = {"arch": arch, "head": head, "params_m": round(params / 1e6, 2),
-                   "train_images_per_s": round(train_speed(arch, head, args.num_classes, args.batch_size,
-                                                           args.steps), 1)}
+            row = {"arch": arch, "head": head, "params_m": round(params / 1e6, 2), "train_images_per_s": {
+                precision: round(train_speed(arch, head, args.num_classes, args.batch_size, args.steps, precision), 1)
+                for precision in args.precision}}
             row.update(onnx_speed(arch, head, args.num_classes, args.threads, Path(tmp)))
             rows.append(row)
     cpu = platform.processor() or platform.machine()
-    print(f"K = {args.num_classes}, batch {args.batch_size}, {args.threads} threads, {cpu}")
+    native_bf16 = resolve_precision("auto", torch.device("cpu")) is not None
+    print(f"K = {args.num_classes}, batch {args.batch_size}, {args.threads} threads, {cpu}, "
+          f"{'native' if native_bf16 else 'no native'} bf16")
     print(f"data path (decode + augment, 1 process): {data_ips:.0f} images/s")
-    head = (f"{'model':<22}{'params M':>9}{'train img/s':>12}{'onnx MB':>9}{'b1 p50 ms':>10}{'b1 img/s':>10}"
-            f"{'b16 img/s':>10}")
+    train_cols = "".join(f"{'train ' + p + ' img/s':>18}" for p in args.precision)
+    head = f"{'model':<22}{'params M':>9}{train_cols}{'onnx MB':>9}{'b1 p50 ms':>10}{'b1 img/s':>10}{'b16 img/s':>10}"
     print(head)
     print("-" * len(head))
     for r in rows:
-        print(f"{r['arch'] + '/' + r['head']:<22}{r['params_m']:>9}{r['train_images_per_s']:>12}{r['onnx_mb']:>9}"
+        train = "".join(f"{r['train_images_per_s'][p]:>18}" for p in args.precision)
+        print(f"{r['arch'] + '/' + r['head']:<22}{r['params_m']:>9}{train}{r['onnx_mb']:>9}"
               f"{r['b1_p50_ms']:>10}{r['b1_images_per_s']:>10}{r['b16_images_per_s']:>10}")
     print(json.dumps({"num_classes": args.num_classes, "batch_size": args.batch_size, "threads": args.threads,
+                      "native_bf16": native_bf16,
                       "data_images_per_s": round(data_ips, 1), "models": rows}))
 
 

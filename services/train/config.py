@@ -14,6 +14,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 Arch = Literal["alexnet", "compact"]
 Head = Literal["classifier", "regressor", "hybrid"]
+Precision = Literal["auto", "fp32", "bf16"]
 #: The hybrid head's default weight of the 2D loss (``Settings.pose_2d_weight``).
 POSE_2D_WEIGHT = 10.0
 
@@ -45,6 +46,10 @@ class Settings(BaseSettings):
     max_steps: int = Field(20000, ge=1, description="stop after this global step (resume continues to it)")
     seed: int = 0
     device: str = Field("auto", description="auto | cpu | cuda | cuda:N")
+    precision: Precision = Field("fp32", description="training arithmetic: bf16 runs the forward pass under "
+                                 "bfloat16 autocast (weights, gradients, optimiser and losses stay float32); "
+                                 "auto: bf16 where the device computes it natively (CUDA with bf16, a CPU with "
+                                 "AVX-512 BF16 or AMX), else fp32")
 
     # Augmentation (training split only).
     flip_prob: float = Field(0.5, ge=0.0, le=1.0)

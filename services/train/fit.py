@@ -20,7 +20,9 @@ settings; only the fields given as overrides change, and the ones that
 define the data or the model may not.
 
 Runs on CUDA when present (``device="auto"``), and under ``torchrun`` with
-DDP (rank 0 logs and checkpoints; each rank reads its own shards).
+DDP (rank 0 logs and checkpoints; each rank reads its own shards). With
+``precision`` bf16 (or auto on a device with native bfloat16) the forward
+pass runs under autocast (mixed precision); the log records which.
 """
 
 from __future__ import annotations
@@ -85,6 +87,20 @@ def resolve_device(name: str) -> torch.device:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise InvalidInputError(f"device {name!r} requested but CUDA is not available")
     return device
+
+
+def resolve_precision(name: str, device: torch.device) -> torch.dtype | None:
+    """``Settings.precision`` on ``device`` -> the autocast dtype (torch.bfloat16), or None for float32."""
+    if name == "fp32":
+        return None
+    if name == "bf16":
+        return torch.bfloat16
+    if device.type == "cuda":
+        native = torch.cuda.is_bf16_supported()
+    else:  # torch's own probes of the CPU (private: a torch without them reads as no support)
+        native = any(getattr(torch.cpu, probe, lambda: False)()
+                     for probe in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"))
+    return torch.bfloat16 if native else None
 
 
 def lr_factor(step: int, warmup_steps: int, decay_steps: int) -> float:
@@ -274,13 +290,18 @@ def joint_l1(pred: torch.Tensor, target: torch.Tensor, visible: torch.Tensor) ->
 
 
 def batch_loss(net: nn.Module, head: str, batch: dict, device: torch.device,
-               pose_2d_weight: float = POSE_2D_WEIGHT, out: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+               pose_2d_weight: float = POSE_2D_WEIGHT, out: torch.Tensor | None = None,
+               autocast: torch.dtype | None = None) -> tuple[torch.Tensor, dict]:
     """The loss of one stream batch: cross-entropy over the K classes (plus, for the hybrid
     head, ``pose_2d_weight`` times the 2D branch's ``joint_l1``), or the MSE of the normalised
-    70-D regression target. ``out``: the net's output for the batch, when already run.
+    70-D regression target. ``out``: the net's output for the batch, when already run;
+    ``autocast``: run the net under autocast to this dtype (``resolve_precision``); the loss
+    is computed in float32 either way.
     Returns (loss, {"accuracy"} for the class heads, and "joint_l1")."""
     if out is None:
-        out = net(batch["image"].to(device, non_blocking=True).float())
+        with torch.autocast(device.type, dtype=autocast or torch.bfloat16, enabled=autocast is not None):
+            out = net(batch["image"].to(device, non_blocking=True).float())
+    out = out.float()
     if head in CLASS_HEADS:
         logits, pose_2d = split_hybrid(out) if head == "hybrid" else (out, None)
         target = batch["label"].to(device)
@@ -327,6 +348,7 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
     """Train (or resume) the run in ``settings.run_dir``; see the module docstring."""
     device = resolve_device(settings.device)
     rank, world, device = _setup_distributed(device)
+    autocast = resolve_precision(settings.precision, device)
     run_dir = Path(settings.run_dir)
     ckpt_path = run_dir / CHECKPOINT_NAME
     shards = resolve_shards(settings.shards)
@@ -422,7 +444,8 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
                              generator=torch.Generator().manual_seed(settings.seed * 1000003 + epoch))
         batches_this_pass = 0
         for batch in loader:
-            loss, extra = batch_loss(model, settings.head, batch, device, settings.pose_2d_weight)
+            loss, extra = batch_loss(model, settings.head, batch, device, settings.pose_2d_weight,
+                                     autocast=autocast)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
@@ -436,7 +459,7 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
             if step % settings.log_every == 0 or step == settings.max_steps:
                 now = time.perf_counter()
                 last_log = {"step": step, "epoch": epoch, "loss": loss.item(), **extra,
-                            "lr": scheduler.get_last_lr()[0],
+                            "lr": scheduler.get_last_lr()[0], "precision": "bf16" if autocast else "fp32",
                             "images_per_s": window_images / max(now - window_start, 1e-9),
                             "skipped": train_stream.error_counts()}
                 log(last_log)

@@ -131,6 +131,8 @@ def soft_argmax(logits: torch.Tensor, size: float = CROP_SIZE) -> torch.Tensor:
     ``size`` x ``size`` px square. Returns (B, J, 2) px (u, v): the softmax
     weighted mean of the cell centres ((i + 0.5) * size / w).
     """
+    if logits.dtype != torch.float32:  # under autocast: px need float32 (bf16 steps by 1 px at 220)
+        logits = logits.float()
     b, j, h, w = logits.shape
     prob = torch.softmax(logits.reshape(b, j, h * w), dim=-1).reshape(b, j, h, w)
     us = (torch.arange(w, dtype=logits.dtype, device=logits.device) + 0.5) * (size / w)

@@ -187,3 +187,43 @@ def test_validate_runs_the_net_once_per_batch_and_matches_the_two_pass_reference
     assert got["pose_2d_px"]["top1"]["all"] == pytest.approx(want["pose_2d_px"]["top1"]["all"], rel=1e-5)
     assert got["mpjpe_mm"] == pytest.approx(want["mpjpe_mm"], rel=1e-5)
     assert got["class_accuracy"] == want["class_accuracy"]
+
+
+def test_precision_resolves_to_an_autocast_dtype(monkeypatch):
+    from services.train.fit import resolve_precision
+
+    cpu = torch.device("cpu")
+    assert resolve_precision("fp32", cpu) is None
+    assert resolve_precision("bf16", cpu) is torch.bfloat16
+    for avx512_bf16, amx, want in ((False, False, None), (True, False, torch.bfloat16), (False, True, torch.bfloat16)):
+        monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda v=avx512_bf16: v, raising=False)
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda v=amx: v, raising=False)
+        assert resolve_precision("auto", cpu) is want
+
+
+def test_bf16_autocast_loss_is_float32_and_close_to_the_float32_loss(trained_run, toy_shards):
+    from services.train.data import ShardStream, make_loader, resolve_shards
+    from services.train.fit import batch_loss, graph_from_checkpoint
+    from services.train.models import build_model
+
+    _, classes = graph_from_checkpoint(load_checkpoint(trained_run[0].checkpoint), TOY_CLASSES)
+    torch.manual_seed(0)
+    net = build_model("compact", "hybrid", TOY_CLASSES).eval()
+    stream = ShardStream(resolve_shards([toy_shards]), split="all", val_fraction=0.2, classes=classes)
+    batch = next(iter(make_loader(stream, 8, 0, drop_last=False)))
+    cpu = torch.device("cpu")
+    full, _ = batch_loss(net, "hybrid", batch, cpu)
+    mixed, extra = batch_loss(net, "hybrid", batch, cpu, autocast=torch.bfloat16)
+    assert mixed.dtype == torch.float32 and mixed.requires_grad
+    # bfloat16 keeps 8 significant bits: the losses agree to about a percent, not to float32's 1e-6.
+    assert float(mixed.detach()) == pytest.approx(float(full.detach()), rel=0.02)
+    assert float(mixed.detach()) != float(full.detach())  # the forward pass did run in bfloat16
+    mixed.backward()
+    assert all(p.grad.dtype == torch.float32 for p in net.parameters() if p.grad is not None)
+
+
+def test_a_bf16_run_logs_its_precision_and_learns(toy_shards, tmp_path):
+    fit(toy_settings(toy_shards, tmp_path / "bf16", head="hybrid", max_steps=16, precision="bf16"))
+    steps = [r for r in _logged(tmp_path / "bf16") if "joint_l1" in r]
+    assert {r["precision"] for r in steps} == {"bf16"}
+    assert steps[-1]["loss"] < steps[0]["loss"]

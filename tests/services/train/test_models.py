@@ -164,3 +164,12 @@ def test_test_time_flip_answers_an_image_and_its_mirror_alike(head):
                                    p2[0, 0], rtol=1e-5, atol=1e-3)
     with pytest.raises(ValueError, match="class head"):
         models.ExportGraph(models.build_model("compact", "regressor", 6), flip=True)
+
+
+def test_soft_argmax_answers_float32_px_for_bfloat16_scores():
+    # In bfloat16 the px near 220 step by 1; the expectation is taken in float32.
+    logits = torch.zeros(1, 1, 4, 5, dtype=torch.bfloat16)
+    logits[0, 0, 3, 4] = 100.0
+    uv = models.soft_argmax(logits)
+    assert uv.dtype == torch.float32
+    assert uv[0, 0].tolist() == pytest.approx([4.5 * 220 / 5, 3.5 * 220 / 4])
