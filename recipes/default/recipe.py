@@ -14,7 +14,9 @@ Steps:
 - ``eval``: each of the two runs, exported as it ships (config ``flip_test``),
   on the held-out real photos (with the mean-pose baseline; a hybrid run also
   with its class means alone) and on the synthetic validation split.
-- ``export``: the run named by config ``ship`` to models/default/.
+- ``export``: the run named by config ``ship`` to models/default/, with its
+  torch weights (weights.pt: ``fit --init-from models/default/weights.pt``
+  fine-tunes the default model on other data).
 - ``regressor``: the holistic regressor baseline (synthetic images alone).
 - ``sweep`` (not part of ``all``; after ``synth``): K and the architecture
   compared on the held-out real photos, each candidate of config ``sweep``
@@ -133,19 +135,21 @@ def card_metrics(root: Path, run_name: str) -> Path:
 
 
 def export(cfg: dict, checkpoint: Path, out: Path, model_id: str, metrics: Path | None = None,
-           refine: bool = True) -> None:
+           refine: bool = True, weights: bool = False) -> None:
     """Export the run ``checkpoint`` to ``out`` (with the test-time flip when config ``flip_test`` says so);
-    ``refine=False``: a hybrid run's class means alone (id suffix -class-means)."""
+    ``refine=False``: a hybrid run's class means alone (id suffix -class-means); ``weights``: also
+    weights.pt, the start for fine-tuning."""
     model_id += "" if refine else "-class-means"
     run([sys.executable, "-m", "services.train", "export", "--checkpoint", str(checkpoint),
          "--out", str(out), "--model-id", model_id, *(["--metrics", str(metrics)] if metrics else []),
-         *([] if refine else ["--no-refine"]), *(["--flip-test"] if cfg.get("flip_test") else [])])
+         *([] if refine else ["--no-refine"]), *(["--flip-test"] if cfg.get("flip_test") else []),
+         *(["--weights"] if weights else [])])
 
 
-def export_run(cfg: dict, root: Path, out: Path, run_name: str, refine: bool = True) -> None:
+def export_run(cfg: dict, root: Path, out: Path, run_name: str, refine: bool = True, weights: bool = False) -> None:
     """One of the recipe's RUNS to ``out``, its card carrying the run's metrics (``card_metrics``) and the
     commands that reproduce it (``REPRODUCE``; a sweep candidate's card does not: ``all`` does not make it)."""
-    export(cfg, root / run_name, out, cfg["model_ids"][run_name], card_metrics(root, run_name), refine)
+    export(cfg, root / run_name, out, cfg["model_ids"][run_name], card_metrics(root, run_name), refine, weights)
     # The card names the commands that reproduce this model, beside the training command it records.
     card_path = out / "model.json"
     card = json.loads(card_path.read_text())
@@ -233,7 +237,7 @@ def main(argv: list[str] | None = None) -> None:
     root = args.root.resolve()
     for step in STEPS if args.step == "all" else (args.step,):
         if step == "export":
-            export_run(cfg, root, MODEL_DIR, cfg["ship"])
+            export_run(cfg, root, MODEL_DIR, cfg["ship"], weights=True)
         else:
             {"synth": synth, "fit": fit, "lift": lift, "finetune": finetune, "eval": evaluate,
              "regressor": regressor, "sweep": sweep}[step](cfg, root)

@@ -75,12 +75,14 @@ def build_parser() -> argparse.ArgumentParser:
                        help="hybrid head: serve the class means, not the 2D branch (for comparison)")
     p_exp.add_argument("--flip-test", dest="flip", action="store_true",
                        help="class heads: also run on the mirrored image and average (twice the compute)")
+    p_exp.add_argument("--weights", action="store_true",
+                       help="also write weights.pt: the torch weights and classes, a start for fit --init-from")
     _add_settings_options(p_exp, ("model_id",))
 
     p_lift = sub.add_parser("lift", help="real 2D-annotated photos -> training shards of a run's pose classes")
     p_lift.add_argument("--images", type=parse_source_arg, nargs="+", required=True, metavar="FORMAT:PATH",
                         help="image sources: lsp:DIR, coco:JSON, mpii:JSON")
-    p_lift.add_argument("--classes", type=Path, required=True, help="a run directory or its classes.npz")
+    p_lift.add_argument("--classes", type=Path, required=True, help="a run directory, its classes.npz, or a checkpoint such as models/default/weights.pt")
     p_lift.add_argument("--out", type=Path, required=True, help="shard folder to write")
     p_lift.add_argument("--exclude-ids", type=Path, help="JSON list of ids to leave out (held-out photos)")
     p_lift.add_argument("--shard-size", type=int, default=500, help="samples per shard")
@@ -137,7 +139,7 @@ def _run(name: str, args: dict, command: str) -> int:
     metrics = read_metrics(args["metrics"]) if args.get("metrics") else None
     card = export_model(args["checkpoint"], args["out"], metrics=metrics,
                         model_id=args.get("model_id", Settings().model_id), refine=args.get("refine", True),
-                        flip=args.get("flip", False))
+                        flip=args.get("flip", False), weights=args.get("weights", False))
     print(json.dumps({k: card[k] for k in ("id", "version", "architecture", "head", "num_classes", "top_k")}))
     return 0
 

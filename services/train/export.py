@@ -1,4 +1,5 @@
-"""Export a checkpoint to the shipped artifact: ``model.onnx`` + ``model.json``.
+"""Export a checkpoint to the shipped artifact: ``model.onnx`` + ``model.json``
+(and, on request, ``weights.pt``: the torch weights, for fine-tuning).
 
 The graph is ``models.ExportGraph`` (network, softmax, top-k, gather of the
 class-mean poses), traced by torch's TorchScript-based ONNX exporter
@@ -7,6 +8,11 @@ project does not depend on) at opset 17 with a dynamic batch axis. After
 writing, the export checks that onnxruntime and torch agree on a random batch
 and that the card validates against the graph (``shared.modelcard``), so a
 bad artifact never leaves this function.
+
+The ONNX graph has the batch norms folded into the convolutions, so training
+cannot continue from it; ``weights.pt`` (``fit.weights_only``: float32
+weights, classes and mean pose, no optimiser state) is the start for
+``fit --init-from``.
 """
 
 from __future__ import annotations
@@ -23,11 +29,12 @@ from shared.errors import ModelCardError
 from shared.modelcard import CARD_NAME, INPUT_NAME, MAX_TOP_K, ONNX_NAME, OUTPUT_NAMES, load_model_card
 from shared.shards import write_json_atomic
 from services.train.card import build_card
-from services.train.fit import graph_from_checkpoint, load_checkpoint
+from services.train.fit import graph_from_checkpoint, load_checkpoint, save_atomic, weights_only
 
 OPSET = 17
 PARITY_ATOL = 1e-4
 POSE_RTOL, POSE_ATOL = 1e-4, 1e-2
+WEIGHTS_NAME = "weights.pt"
 
 
 def export_onnx(graph: torch.nn.Module, path: str | os.PathLike) -> None:
@@ -70,11 +77,13 @@ def check_parity(graph: torch.nn.Module, onnx_path: str | os.PathLike, batch: in
 
 
 def export_model(checkpoint: str | os.PathLike, out_dir: str | os.PathLike, metrics: dict | None = None,
-                 model_id: str | None = None, refine: bool = True, flip: bool = False) -> dict:
+                 model_id: str | None = None, refine: bool = True, flip: bool = False,
+                 weights: bool = False) -> dict:
     """Export a checkpoint into ``out_dir`` (model.onnx, model.json); returns the validated card.
 
     ``refine=False`` serves a hybrid model's class means instead of its 2D branch (for comparison);
-    ``flip=True`` adds the test-time flip (``models.ExportGraph``).
+    ``flip=True`` adds the test-time flip (``models.ExportGraph``); ``weights=True`` also writes
+    ``weights.pt`` (module docstring), and without it a stale one is removed.
     """
     ckpt = load_checkpoint(checkpoint)
     graph, _ = graph_from_checkpoint(ckpt, MAX_TOP_K, refine, flip)
@@ -84,4 +93,8 @@ def export_model(checkpoint: str | os.PathLike, out_dir: str | os.PathLike, metr
     check_parity(graph, onnx_path)
     write_json_atomic(out_dir / CARD_NAME, build_card(ckpt, onnx_path, metrics, model_id, refine=refine,
                                                           flip=flip))
+    if weights:
+        save_atomic(weights_only(ckpt), out_dir / WEIGHTS_NAME)
+    else:  # the weights of an earlier export would not be this model's
+        (out_dir / WEIGHTS_NAME).unlink(missing_ok=True)
     return load_model_card(out_dir)

@@ -186,7 +186,19 @@ def graph_from_checkpoint(ckpt: dict, top_k: int = MAX_TOP_K, refine: bool = Tru
     return graph.eval(), classes
 
 
-def _save_atomic(obj: dict, path: Path) -> None:
+#: What a checkpoint keeps only to resume its own run (``weights_only`` drops them).
+RESUME_STATE = ("optimizer", "scheduler", "rng")
+
+
+def weights_only(ckpt: dict) -> dict:
+    """A checkpoint without its resume state: the weights, classes, mean pose, settings and history.
+
+    A start for fine-tuning (``Settings.init_from``) and for export; it cannot be resumed.
+    """
+    return {k: v for k, v in ckpt.items() if k not in RESUME_STATE}
+
+
+def save_atomic(obj: dict, path: Path) -> None:
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
     torch.save(obj, tmp)
     os.replace(tmp, path)
@@ -417,7 +429,7 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
     def save() -> None:
         if not is_main:
             return
-        _save_atomic({
+        save_atomic({
             "format": CHECKPOINT_FORMAT, "step": step, "epoch": epoch, "batch_in_epoch": batch_in_epoch,
             "arch": settings.arch, "head": settings.head, "num_classes": num_classes,
             "model": net.state_dict(), "optimizer": optimiser.state_dict(), "scheduler": scheduler.state_dict(),

@@ -1,6 +1,6 @@
 """Lift real 2D-annotated photos into training samples of a run's pose classes.
 
-    python -m services.train lift --images lsp:DIR [FORMAT:PATH ...] --classes RUN_DIR --out DIR
+    python -m services.train lift --images lsp:DIR [FORMAT:PATH ...] --classes RUN_DIR|WEIGHTS.pt --out DIR
         [--exclude-ids JSON] [--shard-size N]
 
 Each annotated person of the image sources (LSP, COCO, MPII formats; not
@@ -42,6 +42,7 @@ from shared.sources import Pool, check_excluded, load_pool, read_id_list
 from shared.synthesis import sample_key
 from services.train.classes import load_classes
 from services.train.evaluate import crop_pool_entry
+from services.train.fit import classes_from_checkpoint, load_checkpoint
 
 MIN_VISIBLE = 2  # the normalisation box needs two joints
 
@@ -82,10 +83,16 @@ def write_lifted_shard(path: Path, pool: Pool, entries: np.ndarray, first: int, 
     return len(entries)
 
 
-def resolve_classes(path: str | os.PathLike) -> Path:
-    """A run directory or a classes file -> the classes file."""
+def read_classes(path: str | os.PathLike) -> tuple[PoseClasses, Path]:
+    """A run directory, its classes.npz, or a checkpoint (a model's weights.pt) -> (classes, the file read)."""
     path = Path(path)
-    return path / "classes.npz" if path.is_dir() else path
+    path = path / "classes.npz" if path.is_dir() else path
+    if path.suffix != ".pt":
+        return load_classes(path), path
+    classes = classes_from_checkpoint(load_checkpoint(path))
+    if classes is None:
+        raise InvalidInputError(f"{path} has no pose classes (a regressor); lift needs a class head's run")
+    return classes, path
 
 
 def lift(sources: list[tuple[str, Path]], classes_path: str | os.PathLike, out: str | os.PathLike,
@@ -93,8 +100,7 @@ def lift(sources: list[tuple[str, Path]], classes_path: str | os.PathLike, out: 
     """Write the lifted samples of the image sources to the shard folder ``out``; returns the manifest."""
     if shard_size < 1:
         raise InvalidInputError(f"shard size must be >= 1, got {shard_size}")
-    classes_file = resolve_classes(classes_path)
-    classes = load_classes(classes_file)
+    classes, classes_file = read_classes(classes_path)
     classes_sha = sha256_file(classes_file)
     out = Path(out)
     spec = {"lift": {"image_sources": [{"format": f, "path": str(p)} for f, p in sources],

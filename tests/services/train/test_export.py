@@ -65,3 +65,27 @@ def test_a_card_edited_after_export_is_refused(trained_run, tmp_path):
     (tmp_path / "model" / "model.json").write_text(json.dumps(card))
     with pytest.raises(ModelCardError, match="top_k"):
         load_model_card(tmp_path / "model")
+
+
+def test_exported_weights_start_a_fine_tuning_run_and_give_the_same_graph(trained_run, toy_shards, tmp_path):
+    from services.train.export import WEIGHTS_NAME, check_parity
+    from services.train.fit import RESUME_STATE, fit, graph_from_checkpoint, load_checkpoint
+    from tests.services.train.conftest import toy_settings
+
+    result, _ = trained_run
+    export_model(result.checkpoint, tmp_path / "model", weights=True)
+    weights_path = tmp_path / "model" / WEIGHTS_NAME
+    full, weights = load_checkpoint(result.checkpoint), load_checkpoint(weights_path)
+    assert set(full) - set(weights) == set(RESUME_STATE)
+    assert weights_path.stat().st_size < 0.6 * result.checkpoint.stat().st_size  # AdamW keeps 2 moments per weight
+    # The weights rebuild the graph that was exported: onnxruntime on the ONNX file agrees with it.
+    graph, _ = graph_from_checkpoint(weights)
+    check_parity(graph, tmp_path / "model" / "model.onnx")
+    # A fine-tuning run starts from them (lr ~ 0: the weights stay).
+    tuned = fit(toy_settings(toy_shards, tmp_path / "tuned", init_from=weights_path, lr=1e-12, max_steps=1,
+                             weight_decay=0.0))
+    name = next(n for n in full["model"] if n.endswith("weight"))
+    torch.testing.assert_close(load_checkpoint(tuned.checkpoint)["model"][name], full["model"][name])
+    # An export without weights removes the stale file.
+    export_model(result.checkpoint, tmp_path / "model")
+    assert not weights_path.exists()

@@ -90,3 +90,17 @@ def test_lifted_photos_get_soft_targets_and_synthetic_samples_one_hot(trained_ru
         assert float(x["target"][int(x["label"])]) == 1.0 and float(x["target"].sum()) == 1.0
     with pytest.raises(InvalidInputError):
         ShardStream(shards, "all", classes=classes, soft_label_px=-1.0)
+
+
+def test_lift_reads_the_classes_of_a_checkpoint_file_like_those_of_its_run(trained_run, tmp_path):
+    run_dir = trained_run[1].run_dir
+    from_run, path = lift.read_classes(run_dir)
+    from_ckpt, ckpt_path = lift.read_classes(run_dir / "checkpoint.pt")
+    assert path == run_dir / "classes.npz" and ckpt_path == run_dir / "checkpoint.pt"
+    for field in ("means_3d", "means_2d", "counts"):
+        np.testing.assert_allclose(getattr(from_ckpt, field), getattr(from_run, field), rtol=1e-6)
+    a = lift.lift([("lsp", SAMPLE)], run_dir, tmp_path / "a", shard_size=100)
+    b = lift.lift([("lsp", SAMPLE)], run_dir / "checkpoint.pt", tmp_path / "b", shard_size=100)
+    labels = [[label["lifted"]["class"] for _, _, label in iter_shard(s)] for s in list_shards(tmp_path / "a")]
+    assert labels == [[label["lifted"]["class"] for _, _, label in iter_shard(s)] for s in list_shards(tmp_path / "b")]
+    assert a["counts"] == b["counts"]
