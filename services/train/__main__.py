@@ -82,7 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_lift = sub.add_parser("lift", help="real 2D-annotated photos -> training shards of a run's pose classes")
     p_lift.add_argument("--images", type=parse_source_arg, nargs="+", required=True, metavar="FORMAT:PATH",
                         help="image sources: lsp:DIR, coco:JSON, mpii:JSON")
-    p_lift.add_argument("--classes", type=Path, required=True, help="a run directory, its classes.npz, or a checkpoint such as models/default/weights.pt")
+    p_lift.add_argument("--classes", type=Path, required=True,
+                        help="a run directory, its classes.npz, or a checkpoint such as models/default/weights.pt")
     p_lift.add_argument("--out", type=Path, required=True, help="shard folder to write")
     p_lift.add_argument("--exclude-ids", type=Path, help="JSON list of ids to leave out (held-out photos)")
     p_lift.add_argument("--shard-size", type=int, default=500, help="samples per shard")
