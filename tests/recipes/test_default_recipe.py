@@ -60,6 +60,19 @@ def test_exports_pass_the_flip_and_the_class_means_variant(tmp_path, commands, f
         assert json.loads((tmp_path / name / "model.json").read_text())["training"]["reproduce"] == recipe.REPRODUCE
 
 
+def test_the_export_step_ships_the_torch_weights_with_the_model(tmp_path, commands, monkeypatch):
+    model_dir = tmp_path / "models" / "default"
+    model_dir.mkdir(parents=True)
+    (model_dir / "model.json").write_text('{"training": {}}')  # what the (not run) export would have written
+    monkeypatch.setattr(recipe, "MODEL_DIR", model_dir)
+    recipe.main(["export", "--root", str(tmp_path)])
+    (shipped,) = (vars(build_parser().parse_args(c)) for c in commands)
+    assert shipped["out"] == model_dir and shipped["weights"]
+    # The evaluation's exports (scratch folders) do not carry them.
+    recipe.export_run(json.loads(recipe.CONFIG.read_text()), tmp_path, model_dir, "finetune")
+    assert not vars(build_parser().parse_args(commands[-1]))["weights"]
+
+
 SWEEP = {"fit_steps": 40, "finetune_steps": 30, "candidates": [
     {"name": "compact-k500", "arch": "compact", "num_classes": 500},
     {"name": "alexnet-k1000", "arch": "alexnet", "num_classes": 1000, "fit_steps": 5, "finetune_steps": 4}]}
