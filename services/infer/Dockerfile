@@ -7,6 +7,7 @@ RUN pip install --no-cache-dir -r requirements/infer.txt
 COPY shared/ shared/
 COPY services/__init__.py services/
 COPY services/infer/ services/infer/
-COPY models/default/ models/default/
+# The served graph and its card; not weights.pt (torch weights, for fine-tuning only).
+COPY models/default/model.onnx models/default/model.json models/default/
 EXPOSE 8000
 CMD ["uvicorn", "services.infer.app:app", "--host", "0.0.0.0", "--port", "8000"]
