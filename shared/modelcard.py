@@ -30,6 +30,8 @@ from shared.skeleton import JOINTS, NUM_JOINTS
 
 CARD_NAME = "model.json"
 ONNX_NAME = "model.onnx"
+#: Optional beside them: the torch weights (services.train.export), a start for fine-tuning.
+WEIGHTS_NAME = "weights.pt"
 INPUT_NAME = "image"
 INPUT_SHAPE = [None, 3, CROP_SIZE, CROP_SIZE]
 OUTPUT_NAMES = ["scores", "class_ids", "poses_3d", "poses_2d"]

@@ -1,6 +1,6 @@
 """The default model's recipe: synthesise, fit, evaluate on held-out real photos, export.
 
-    python -m recipes.default.recipe [synth|fit|lift|finetune|eval|export|regressor|all|sweep] [--root DIR]
+    python -m recipes.default.recipe [synth|fit|lift|finetune|eval|export|regressor|all|sweep|extend] [--root DIR]
 
 Steps:
 - ``synth``: the synthetic training set (paper section 3), shards in ROOT/shards.
@@ -21,6 +21,9 @@ Steps:
 - ``sweep`` (not part of ``all``; after ``synth``): K and the architecture
   compared on the held-out real photos, each candidate of config ``sweep``
   through both stages at a short budget, in ROOT/sweep (``sweep``).
+- ``extend`` (not part of ``all``): the shipped model trained further from
+  its weights.pt (config ``extend``), shipped when it beats the shipped card
+  on the held-out photos (``extend``).
 
 Every step is resumable: ``synth`` and ``lift`` keep complete shards and
 write the missing ones, ``fit`` and ``finetune`` continue from their last
@@ -45,6 +48,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from shared.modelcard import CARD_NAME, WEIGHTS_NAME
+
 REPO = Path(__file__).resolve().parents[2]
 HERE = Path(__file__).resolve().parent
 CONFIG = HERE / "config.json"
@@ -61,13 +66,14 @@ def with_data(specs: list[str], data: Path) -> list[str]:
     return [f"{fmt}:{data / rel}" for fmt, _, rel in (s.partition(":") for s in specs)]
 
 
-def synth(cfg: dict, root: Path) -> None:
-    s, data = cfg["synthesis"], (REPO / cfg["data"]).resolve()
+def synth(cfg: dict, root: Path, out: Path | None = None, overrides: dict | None = None) -> None:
+    """Config ``synthesis`` (plus ``overrides``) into ``out`` (default ROOT/shards)."""
+    s, data = {**cfg["synthesis"], **(overrides or {})}, (REPO / cfg["data"]).resolve()
     run([sys.executable, "-m", "services.synth.local",
          "--mocap", *with_data(s["mocap"], data), "--images", *with_data(s["images"], data),
          "--exclude-ids", str(REPO / s["exclude_ids"]), "--num-poses", str(s["num_poses"]),
          "--views-per-pose", str(s["views_per_pose"]), "--seed", str(s["seed"]),
-         "--shard-size", str(s["shard_size"]), "--workers", str(s["workers"]), "--out", str(root / "shards")])
+         "--shard-size", str(s["shard_size"]), "--workers", str(s["workers"]), "--out", str(out or root / "shards")])
 
 
 def fit(cfg: dict, root: Path, run_dir: Path | None = None, overrides: dict | None = None) -> None:
@@ -84,11 +90,12 @@ def fit(cfg: dict, root: Path, run_dir: Path | None = None, overrides: dict | No
     run(cmd)
 
 
-def lift(cfg: dict, root: Path, base: Path | None = None) -> None:
-    """The pool photos labelled with BASE/train's classes, in BASE/lifted (BASE: default ROOT)."""
+def lift(cfg: dict, root: Path, base: Path | None = None, classes: Path | None = None) -> None:
+    """The pool photos labelled with the classes of ``classes`` (default BASE/train), in BASE/lifted
+    (BASE: default ROOT)."""
     base, data = base or root, (REPO / cfg["data"]).resolve()
     run([sys.executable, "-m", "services.train", "lift", "--images", *with_data(cfg["synthesis"]["images"], data),
-         "--classes", str(base / "train"), "--exclude-ids", str(REPO / cfg["synthesis"]["exclude_ids"]),
+         "--classes", str(classes or base / "train"), "--exclude-ids", str(REPO / cfg["synthesis"]["exclude_ids"]),
          "--shard-size", str(cfg["lift"]["shard_size"]), "--out", str(base / "lifted")])
 
 
@@ -150,10 +157,14 @@ def export_run(cfg: dict, root: Path, out: Path, run_name: str, refine: bool = T
     """One of the recipe's RUNS to ``out``, its card carrying the run's metrics (``card_metrics``) and the
     commands that reproduce it (``REPRODUCE``; a sweep candidate's card does not: ``all`` does not make it)."""
     export(cfg, root / run_name, out, cfg["model_ids"][run_name], card_metrics(root, run_name), refine, weights)
-    # The card names the commands that reproduce this model, beside the training command it records.
-    card_path = out / "model.json"
+    set_reproduce(out, REPRODUCE)
+
+
+def set_reproduce(model: Path, commands: list[str]) -> None:
+    """The card of ``model`` names the commands that reproduce it, beside the training command it records."""
+    card_path = model / "model.json"
     card = json.loads(card_path.read_text())
-    card["training"]["reproduce"] = REPRODUCE
+    card["training"]["reproduce"] = commands
     card_path.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
 
 
@@ -223,9 +234,45 @@ def sweep(cfg: dict, root: Path) -> list[dict]:
     return rows
 
 
+def extend(cfg: dict, root: Path) -> dict:
+    """The shipped model trained further, shipped in its place when it does better on the held-out photos.
+
+    Stage 2 flattens but has not converged, and one session's compute may not afford the whole recipe
+    again: this step starts from models/default/weights.pt instead. In ROOT/extend-VERSION (VERSION: the
+    starting model's): a small synthetic set of its own (config ``extend.synthesis``: overrides of
+    ``synthesis``, a new seed), the pool photos lifted with the model's own classes, and a run of
+    ``finetune``'s settings with the other ``extend`` fields over them (a new warm-up and cosine decay).
+    The run is exported with its weights and measured on the held-out photos with the mean pose beside
+    it; it replaces models/default when its 13-joint top-1 error is below the shipped card's, and its
+    card's ``reproduce`` is the old one plus this step. Resumable like the steps it is made of.
+    Returns {"from", "to"} (px) and "shipped".
+    """
+    card = json.loads((MODEL_DIR / CARD_NAME).read_text())
+    weights, base, key = MODEL_DIR / WEIGHTS_NAME, root / f"extend-{card['version']}", f"lsp:lspet/onnx:{card['id']}"
+    more = dict(cfg["extend"])
+    synth(cfg, root, base / "shards", more.pop("synthesis"))
+    lift(cfg, root, base, classes=weights)
+    tune = {k: v for k, v in cfg["finetune"].items() if k != "synthetic_shards"}
+    fit(cfg, root, base / "finetune",
+        {**tune, **more, "init_from": weights, "shards": [base / "lifted", base / "shards"]})
+    if not (base / "eval.json").exists():
+        export(cfg, base / "finetune", base / "model", card["id"], weights=True)
+        eval_real(cfg, base / "model", base / "eval.json", "--baseline")  # the mean pose: from weights.pt
+    before = card["metrics"][key]["pose_2d_px"]["top1"]["all"]
+    after = json.loads((base / "eval.json").read_text())["results"][key]["pose_2d_px"]["top1"]["all"]
+    shipped = after < before
+    if shipped:
+        export(cfg, base / "finetune", MODEL_DIR, card["id"], base / "eval.json", weights=True)
+        set_reproduce(MODEL_DIR, [*card["training"]["reproduce"],
+                                  f"python -m recipes.default.recipe extend  # from version {card['version']}"])
+    print(f"extend: held-out top-1 {before:.2f} -> {after:.2f} px; "
+          + ("shipped to models/default" if shipped else "not shipped (no better)"))
+    return {"from": before, "to": after, "shipped": shipped}
+
+
 STEPS = ("synth", "fit", "lift", "finetune", "eval", "export", "regressor")
 #: Steps that ``all`` leaves out.
-EXTRA_STEPS = ("sweep",)
+EXTRA_STEPS = ("sweep", "extend")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -240,7 +287,7 @@ def main(argv: list[str] | None = None) -> None:
             export_run(cfg, root, MODEL_DIR, cfg["ship"], weights=True)
         else:
             {"synth": synth, "fit": fit, "lift": lift, "finetune": finetune, "eval": evaluate,
-             "regressor": regressor, "sweep": sweep}[step](cfg, root)
+             "regressor": regressor, "sweep": sweep, "extend": extend}[step](cfg, root)
 
 
 if __name__ == "__main__":

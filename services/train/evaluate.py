@@ -31,7 +31,7 @@ import torch
 from shared.camera import apply_affine, box_to_crop_affine, crop_to_box, normalisation_box
 from shared.errors import DataSourceError, InvalidInputError, ShapeError
 from shared.metrics import best_of_k, group_errors, mpjpe, pa_mpjpe, pose_2d_error
-from shared.modelcard import MAX_TOP_K, ONNX_NAME, OUTPUT_NAMES, load_model_card
+from shared.modelcard import MAX_TOP_K, ONNX_NAME, OUTPUT_NAMES, WEIGHTS_NAME, load_model_card
 from shared.skeleton import COCO_KEYPOINTS, EVAL_JOINTS, JOINT_GROUPS, NUM_JOINTS
 from shared.sources import Pool, coco_to_lsp, pool_image, read_id_list
 from services.train.data import ShardStream, make_loader
@@ -384,7 +384,7 @@ def run_eval(model_dir: Path | None = None, checkpoint: Path | None = None, base
     Predictors: the ONNX model in ``model_dir``, the torch ``checkpoint``,
     with ``baseline`` the mean pose of the checkpoint's training split (or,
     when no checkpoint is given, of the train split of ``baseline_shards``,
-    else of ``shards``), and with
+    else the one in ``model_dir``'s weights.pt, else of ``shards``), and with
     ``mediapipe`` MediaPipe BlazePose (``MediaPipePredictor``; its summaries
     add "no_detection", the crops where it found no person). Data: the
     ``split`` of ``shards`` and the LSP-format folder ``lsp`` (restricted to
@@ -402,8 +402,11 @@ def run_eval(model_dir: Path | None = None, checkpoint: Path | None = None, base
         predictors.append(TorchPredictor.from_checkpoint(checkpoint, device=str(resolve_device(device))))
     if baseline:
         source = baseline_shards or shards  # without a checkpoint, the shards that give the mean pose
-        if checkpoint is not None:
-            mean = load_checkpoint(checkpoint)["mean_pose"]
+        mean_from = checkpoint
+        if mean_from is None and not baseline_shards and model_dir is not None:
+            mean_from = Path(model_dir) / WEIGHTS_NAME if (Path(model_dir) / WEIGHTS_NAME).is_file() else None
+        if mean_from is not None:
+            mean = load_checkpoint(mean_from)["mean_pose"]
             predictors.append(MeanPosePredictor(np.asarray(mean["pose_2d"]), np.asarray(mean["pose_3d"])))
         elif source:
             from services.train.data import read_labels, resolve_shards

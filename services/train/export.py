@@ -26,7 +26,8 @@ import torch
 
 from shared.camera import CROP_SIZE
 from shared.errors import ModelCardError
-from shared.modelcard import CARD_NAME, INPUT_NAME, MAX_TOP_K, ONNX_NAME, OUTPUT_NAMES, load_model_card
+from shared.modelcard import (CARD_NAME, INPUT_NAME, MAX_TOP_K, ONNX_NAME, OUTPUT_NAMES, WEIGHTS_NAME,
+                              load_model_card)
 from shared.shards import write_json_atomic
 from services.train.card import build_card
 from services.train.fit import graph_from_checkpoint, load_checkpoint, save_atomic, weights_only
@@ -34,7 +35,6 @@ from services.train.fit import graph_from_checkpoint, load_checkpoint, save_atom
 OPSET = 17
 PARITY_ATOL = 1e-4
 POSE_RTOL, POSE_ATOL = 1e-4, 1e-2
-WEIGHTS_NAME = "weights.pt"
 
 
 def export_onnx(graph: torch.nn.Module, path: str | os.PathLike) -> None:

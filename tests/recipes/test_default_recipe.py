@@ -141,3 +141,55 @@ def test_the_sweep_is_a_step_of_its_own_and_its_candidates_are_named_once():
     assert len(set(names)) == len(names)
     assert {"arch": cfg["fit"]["arch"], "num_classes": cfg["fit"]["num_classes"]} in [
         {k: c[k] for k in ("arch", "num_classes")} for c in cfg["sweep"]["candidates"]]
+
+
+@pytest.mark.parametrize("after,shipped", [(29.5, True), (31.5, False)])
+def test_extend_trains_the_shipped_model_further_and_ships_it_only_when_better(tmp_path, monkeypatch, after,
+                                                                               shipped):
+    from services.synth.local import build_parser as synth_parser
+
+    cfg = json.loads(recipe.CONFIG.read_text())
+    model_dir = tmp_path / "models" / "default"
+    model_dir.mkdir(parents=True)
+    key = "lsp:lspet/onnx:the-model"
+    card = {"id": "the-model", "version": "abc123", "metrics": {key: {"pose_2d_px": {"top1": {"all": 31.0}}}},
+            "training": {"reproduce": ["python -m recipes.default.recipe all"]}}
+    (model_dir / "model.json").write_text(json.dumps(card))
+    monkeypatch.setattr(recipe, "MODEL_DIR", model_dir)
+    ran = []
+
+    def run(cmd):  # parse every command as its CLI would; an export writes its card, an eval its results
+        if cmd[2] == "services.synth.local":
+            ran.append({"command": "synth", **vars(synth_parser().parse_args(cmd[3:]))})
+            return
+        args = vars(build_parser().parse_args(cmd[3:]))
+        ran.append(args)
+        if args["command"] == "export":
+            args["out"].mkdir(parents=True, exist_ok=True)
+            (args["out"] / "model.json").write_text(json.dumps({**card, "training": {}}))
+        if args["command"] == "eval":
+            args["out"].write_text(json.dumps({"results": {key: {"pose_2d_px": {"top1": {"all": after}}}}}))
+
+    monkeypatch.setattr(recipe, "run", run)
+    assert recipe.extend(cfg, tmp_path) == {"from": 31.0, "to": after, "shipped": shipped}
+    base = tmp_path / "extend-abc123"  # named by the starting model's version
+    assert [a["command"] for a in ran] == ["synth", "lift", "fit", "export", "eval"] + ["export"] * shipped
+    synth_args, lifted, tune, scratch, evaluation = ran[:5]
+    assert synth_args["out"] == base / "shards" and synth_args["views_per_pose"] == cfg["synthesis"]["views_per_pose"]
+    assert synth_args["num_poses"] == cfg["extend"]["synthesis"]["num_poses"]
+    assert synth_args["seed"] == cfg["extend"]["synthesis"]["seed"] != cfg["synthesis"]["seed"]  # new images
+    assert lifted["classes"] == model_dir / "weights.pt" and lifted["out"] == base / "lifted"
+    assert tune["init_from"] == model_dir / "weights.pt" and tune["shards"] == [base / "lifted", base / "shards"]
+    assert tune["run_dir"] == base / "finetune" and tune["lr"] == cfg["extend"]["lr"]
+    assert tune["max_steps"] == tune["decay_steps"] == cfg["extend"]["max_steps"]
+    assert tune["pose_2d_weight"] == cfg["finetune"]["pose_2d_weight"]
+    assert scratch["out"] == base / "model" and scratch["weights"]
+    assert evaluation["baseline"] and evaluation["model"] == base / "model" and not evaluation["baseline_shards"]
+    reproduce = json.loads((model_dir / "model.json").read_text())["training"]["reproduce"]
+    if shipped:
+        assert ran[5]["out"] == model_dir and ran[5]["weights"] and ran[5]["metrics"] == base / "eval.json"
+        assert reproduce == [*card["training"]["reproduce"],
+                             "python -m recipes.default.recipe extend  # from version abc123"]
+    else:
+        assert reproduce == card["training"]["reproduce"]
+    assert "extend" in recipe.EXTRA_STEPS and "extend" not in recipe.STEPS

@@ -175,6 +175,24 @@ def test_the_baseline_can_come_from_shards_it_is_not_evaluated_on(toy_shards):
     assert report["results"][name]["pose_2d_px"] == reference["pose_2d_px"]
 
 
+def test_a_model_folder_with_weights_gives_the_baseline_its_training_mean_pose(trained_run, tmp_path):
+    result, settings = trained_run
+    folder = REPO / "data" / "sample" / "lspet-sample"
+    export_model(result.checkpoint, tmp_path / "model", weights=True)
+    got = evaluate.run_eval(model_dir=tmp_path / "model", baseline=True, lsp=folder)["results"]
+    want = evaluate.run_eval(checkpoint=result.checkpoint, baseline=True, lsp=folder)["results"]
+    name = "lsp:lspet-sample/mean-pose"
+    assert got[name]["pose_2d_px"] == want[name]["pose_2d_px"]
+    # Shards given for the baseline win; a model folder without weights needs them.
+    from_shards = evaluate.run_eval(model_dir=tmp_path / "model", baseline=True, baseline_shards=settings.shards,
+                                    val_fraction=settings.val_fraction, lsp=folder)["results"]
+    for which in ("top1", "oracle"):  # the same training split's mean, computed again
+        assert from_shards[name]["pose_2d_px"][which] == pytest.approx(want[name]["pose_2d_px"][which])
+    export_model(result.checkpoint, tmp_path / "model")
+    with pytest.raises(InvalidInputError, match="mean-pose baseline"):
+        evaluate.run_eval(model_dir=tmp_path / "model", baseline=True, lsp=folder)
+
+
 def test_table_columns_line_up_for_long_names():
     from services.train.evaluate import format_table
 

@@ -8,7 +8,7 @@ import torch
 from services.train.export import export_model, export_onnx
 from services.train.models import ExportGraph, build_model
 from shared.errors import ModelCardError
-from shared.modelcard import OUTPUT_NAMES, load_model_card
+from shared.modelcard import OUTPUT_NAMES, WEIGHTS_NAME, load_model_card
 from shared.skeleton import JOINTS
 
 
@@ -68,7 +68,7 @@ def test_a_card_edited_after_export_is_refused(trained_run, tmp_path):
 
 
 def test_exported_weights_start_a_fine_tuning_run_and_give_the_same_graph(trained_run, toy_shards, tmp_path):
-    from services.train.export import WEIGHTS_NAME, check_parity
+    from services.train.export import check_parity
     from services.train.fit import RESUME_STATE, fit, graph_from_checkpoint, load_checkpoint
     from tests.services.train.conftest import toy_settings
 
