@@ -2,7 +2,9 @@
 
 import json
 
-from shared.modelcard import CARD_NAME, ONNX_NAME, load_model_card
+from services.train.export import check_parity
+from services.train.fit import RESUME_STATE, graph_from_checkpoint, load_checkpoint
+from shared.modelcard import ONNX_NAME, WEIGHTS_NAME, load_model_card
 from shared.sources import read_id_list
 from tests.support import REPO
 
@@ -14,7 +16,7 @@ HELD_OUT = len(read_id_list(REPO / "recipes" / "default" / "val_ids.json"))
 def test_the_default_model_is_the_recipes_shipped_run_and_under_40_mb():
     card = load_model_card(MODEL)  # checks the card against the ONNX graph
     assert card["id"] == CONFIG["model_ids"][CONFIG["ship"]]
-    assert (MODEL / ONNX_NAME).stat().st_size + (MODEL / CARD_NAME).stat().st_size < 40 * 2 ** 20
+    assert sum(p.stat().st_size for p in MODEL.iterdir()) < 40 * 2 ** 20  # graph, card and torch weights
     assert card["training"]["reproduce"] and card["training"]["steps"] > 0
 
 
@@ -26,3 +28,14 @@ def test_its_card_carries_the_held_out_real_photo_metrics():
     top1, oracle = real["pose_2d_px"]["top1"]["all"], real["pose_2d_px"]["oracle"]["all"]
     assert 0 < oracle <= top1
     assert card["metrics"]["lsp:lspet/mean-pose"]["samples"] == real["samples"]
+
+
+def test_its_torch_weights_rebuild_the_shipped_graph():
+    card = load_model_card(MODEL)
+    weights = load_checkpoint(MODEL / WEIGHTS_NAME)
+    assert not set(RESUME_STATE) & set(weights)  # a start for fine-tuning, not a run to resume
+    assert (weights["arch"], weights["head"], weights["num_classes"]) == (card["architecture"], card["head"],
+                                                                          card["num_classes"])
+    graph, _ = graph_from_checkpoint(weights, card["top_k"], refine="branch" in card["answer"]["pose_2d"],
+                                     flip=card["test_time_flip"])
+    check_parity(graph, MODEL / ONNX_NAME)  # raises when onnxruntime on the shipped file disagrees
