@@ -55,11 +55,11 @@ def train_speed(arch: str, head: str, k: int, batch: int, steps: int, precision:
     data = {"image": torch.randint(0, 256, (batch, 3, 220, 220), dtype=torch.uint8),
             "label": torch.randint(0, k, (batch,)), "pose_3d": torch.randn(batch, 14, 3) * 300,
             "pose_2d": torch.rand(batch, 14, 2) * 220, "visible": torch.ones(batch, 14, dtype=torch.bool)}
+    autocast = resolve_precision(precision, torch.device("cpu"))
     times = []
     for i in range(steps + 1):
         start = time.perf_counter()
-        loss, _ = batch_loss(net, head, data, torch.device("cpu"),
-                             autocast=resolve_precision(precision, torch.device("cpu")))
+        loss, _ = batch_loss(net, head, data, torch.device("cpu"), autocast=autocast)
         opt.zero_grad()
         loss.backward()
         opt.step()

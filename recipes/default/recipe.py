@@ -162,7 +162,7 @@ def export_run(cfg: dict, root: Path, out: Path, run_name: str, refine: bool = T
 
 def set_reproduce(model: Path, commands: list[str]) -> None:
     """The card of ``model`` names the commands that reproduce it, beside the training command it records."""
-    card_path = model / "model.json"
+    card_path = model / CARD_NAME
     card = json.loads(card_path.read_text())
     card["training"]["reproduce"] = commands
     card_path.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
