@@ -160,6 +160,18 @@ def export_run(cfg: dict, root: Path, out: Path, run_name: str, refine: bool = T
     set_reproduce(out, REPRODUCE)
 
 
+def repo_commit() -> str:
+    """The checked-out commit (short), with ``+changes`` when tracked files differ from it: what a step ran."""
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, check=True).stdout.strip()
+
+    try:
+        sha, dirty = git("rev-parse", "--short=12", "HEAD"), git("status", "--porcelain", "--untracked-files=no")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return sha + ("+changes" if dirty else "")
+
+
 def set_reproduce(model: Path, commands: list[str]) -> None:
     """The card of ``model`` names the commands that reproduce it, beside the training command it records."""
     card_path = model / CARD_NAME
@@ -244,12 +256,13 @@ def extend(cfg: dict, root: Path) -> dict:
     ``finetune``'s settings with the other ``extend`` fields over them (a new warm-up and cosine decay).
     The run is exported with its weights and measured on the held-out photos with the mean pose beside
     it; it replaces models/default when its 13-joint top-1 error is below the shipped card's, and its
-    card's ``reproduce`` is the old one plus this step. Resumable like the steps it is made of.
+    card's ``reproduce`` is the old one plus this step, at the commit it ran (the config of the next round
+    may differ). Resumable like the steps it is made of.
     Returns {"from", "to"} (px) and "shipped".
     """
     card = json.loads((MODEL_DIR / CARD_NAME).read_text())
     weights, base, key = MODEL_DIR / WEIGHTS_NAME, root / f"extend-{card['version']}", f"lsp:lspet/onnx:{card['id']}"
-    more = dict(cfg["extend"])
+    more, commit = dict(cfg["extend"]), repo_commit()  # the config and code this round runs
     synth(cfg, root, base / "shards", more.pop("synthesis"))
     lift(cfg, root, base, classes=weights)
     tune = {k: v for k, v in cfg["finetune"].items() if k != "synthetic_shards"}
@@ -264,7 +277,8 @@ def extend(cfg: dict, root: Path) -> dict:
     if shipped:
         export(cfg, base / "finetune", MODEL_DIR, card["id"], base / "eval.json", weights=True)
         set_reproduce(MODEL_DIR, [*card["training"]["reproduce"],
-                                  f"python -m recipes.default.recipe extend  # from version {card['version']}"])
+                                  f"python -m recipes.default.recipe extend  # from version {card['version']}, "
+                                  f"at commit {commit}"])
     print(f"extend: held-out top-1 {before:.2f} -> {after:.2f} px; "
           + ("shipped to models/default" if shipped else "not shipped (no better)"))
     return {"from": before, "to": after, "shipped": shipped}

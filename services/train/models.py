@@ -26,6 +26,14 @@ Heads (``head``):
   cell centre give each joint's position in px of the 220 box (integral
   regression, differentiable, trained with an L1 loss on the visible
   joints). The output is K logits followed by the 28 numbers of the 2D pose.
+  ``context_blocks`` > 0 adds a context path at the middle tap's grid (14 x 14
+  for ``compact``): that many dilated 3x3 convolutions (dilation 1, 2, 4,
+  1, ...) over the middle and deep projections, then a 1x1 convolution whose
+  weights start at zero, upsampled and added before the two 3x3
+  convolutions. It widens what each heatmap cell sees (a foot's from the
+  whole leg, left from right) at a fraction of the cost at 28 x 28, and since
+  it starts as an exact zero, a trained branch can grow it and carry on from
+  where it was (``fit``'s ``init_from``).
   Why: a class mean is a coarse answer (the nearest of K=1000 classes lies
   27.5 px from a held-out LSPET pose on average), while the branch learns
   the 2D pose from the real photos' own annotations.
@@ -73,6 +81,10 @@ OUTPUT_NAMES = ("scores", "class_ids", "poses_3d", "poses_2d")
 #: Where the hybrid head's 2D branch taps each backbone: (index in ``features``, channels), shallow to deep.
 TAPS = {"compact": ((3, 48), (5, 96), (7, 192)), "alexnet": ((3, 96), (7, 256), (13, 256))}
 JOINT_BRANCH_WIDTH = 64
+#: Dilations of the hybrid branch's context path, repeated as blocks are added.
+CONTEXT_DILATIONS = (1, 2, 4)
+#: The state-dict prefix of the context path: what growing a branch adds (``fit``'s ``init_from``).
+CONTEXT_PREFIX = "joints.context."
 
 
 class Normalise(nn.Module):
@@ -104,8 +116,8 @@ def _alexnet_features() -> tuple[nn.Module, int]:
     return features, 4096
 
 
-def _conv_bn(cin: int, cout: int, stride: int = 1, kernel: int = 3) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, kernel, stride, kernel // 2, bias=False),
+def _conv_bn(cin: int, cout: int, stride: int = 1, kernel: int = 3, dilation: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, kernel, stride, dilation * (kernel // 2), dilation, bias=False),
                          nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
 
@@ -143,21 +155,32 @@ def soft_argmax(logits: torch.Tensor, size: float = CROP_SIZE) -> torch.Tensor:
 class JointBranch(nn.Module):
     """The hybrid head's 2D branch (module docstring).
 
-    forward(list of backbone maps (B, C_i, h_i, w_i), shallow first) ->
+    forward(list of three backbone maps (B, C_i, h_i, w_i), shallow first) ->
     (B, 14, 2) px in the 220 box.
     """
 
-    def __init__(self, channels: tuple[int, ...], width: int = JOINT_BRANCH_WIDTH) -> None:
+    def __init__(self, channels: tuple[int, ...], width: int = JOINT_BRANCH_WIDTH, context_blocks: int = 0) -> None:
         super().__init__()
         self.laterals = nn.ModuleList(nn.Conv2d(c, width, 1) for c in channels)
+        self.context = None
+        if context_blocks > 0:
+            out = nn.Conv2d(width, width, 1)
+            nn.init.zeros_(out.weight)
+            nn.init.zeros_(out.bias)
+            self.context = nn.Sequential(
+                *(_conv_bn(width, width, dilation=CONTEXT_DILATIONS[i % len(CONTEXT_DILATIONS)])
+                  for i in range(context_blocks)), out)
         self.mix = nn.Sequential(_conv_bn(width, width), _conv_bn(width, width))
         self.heatmaps = nn.Conv2d(width, NUM_JOINTS, 1)
 
     def forward(self, maps: list[torch.Tensor]) -> torch.Tensor:
-        size = maps[0].shape[-2:]
-        x = self.laterals[0](maps[0])
-        for lateral, m in zip(self.laterals[1:], maps[1:]):
-            x = x + nn.functional.interpolate(lateral(m), size=size, mode="bilinear", align_corners=False)
+        def resize(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+            return nn.functional.interpolate(x, size=like.shape[-2:], mode="bilinear", align_corners=False)
+
+        shallow, middle, deep = (lateral(m) for lateral, m in zip(self.laterals, maps))
+        x = shallow + resize(middle, shallow) + resize(deep, shallow)
+        if self.context is not None:
+            x = x + resize(self.context(middle + resize(deep, middle)), shallow)
         return soft_argmax(self.heatmaps(self.mix(x)))
 
 
@@ -169,18 +192,21 @@ class PoseNet(nn.Module):
     logits then the (14, 2) px 2D pose flattened (hybrid; ``split_hybrid``).
     """
 
-    def __init__(self, arch: str, head: str, num_classes: int) -> None:
+    def __init__(self, arch: str, head: str, num_classes: int, context_blocks: int = 0) -> None:
         super().__init__()
         if arch not in ARCHS:
             raise ValueError(f"unknown architecture {arch!r}; choose one of {ARCHS}")
         if head not in HEADS:
             raise ValueError(f"unknown head {head!r}; choose one of {HEADS}")
+        if context_blocks and head != "hybrid":
+            raise ValueError(f"context blocks belong to the hybrid head's 2D branch, not to a {head!r} head")
         self.arch, self.head_type, self.num_classes = arch, head, num_classes
         self.normalise = Normalise()
         self.features, width = _alexnet_features() if arch == "alexnet" else _compact_features()
         self.output = nn.Linear(width, num_classes if head in CLASS_HEADS else REGRESSION_DIM)
         self.taps = tuple(i for i, _ in TAPS[arch]) if head == "hybrid" else ()
-        self.joints = JointBranch(tuple(c for _, c in TAPS[arch])) if head == "hybrid" else None
+        self.joints = JointBranch(tuple(c for _, c in TAPS[arch]), context_blocks=context_blocks) \
+            if head == "hybrid" else None
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         x = self.normalise(image)
@@ -200,7 +226,7 @@ def split_hybrid(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return out[:, :-n2], out[:, -n2:].reshape(-1, NUM_JOINTS, 2)
 
 
-def build_model(arch: str, head: str = "classifier", num_classes: int = 5000) -> PoseNet:
+def build_model(arch: str, head: str = "classifier", num_classes: int = 5000, context_blocks: int = 0) -> PoseNet:
     """The one constructor of every model (see the module docstring).
 
     ``compact`` keeps its convolution weights channels-last: oneDNN's CPU
@@ -209,7 +235,7 @@ def build_model(arch: str, head: str = "classifier", num_classes: int = 5000) ->
     normalisation it trained slower channels-last. The layout changes no value
     beyond float rounding, and checkpoints load into either layout.
     """
-    net = PoseNet(arch, head, num_classes)
+    net = PoseNet(arch, head, num_classes, context_blocks)
     return net.to(memory_format=torch.channels_last) if arch == "compact" else net
 
 

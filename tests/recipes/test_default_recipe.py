@@ -1,6 +1,7 @@
 """The default recipe builds CLI commands that the real parsers accept, in the documented order."""
 
 import json
+import subprocess
 
 import pytest
 
@@ -183,13 +184,17 @@ def test_extend_trains_the_shipped_model_further_and_ships_it_only_when_better(t
     assert tune["run_dir"] == base / "finetune" and tune["lr"] == cfg["extend"]["lr"]
     assert tune["max_steps"] == tune["decay_steps"] == cfg["extend"]["max_steps"]
     assert tune["pose_2d_weight"] == cfg["finetune"]["pose_2d_weight"]
+    assert tune["context_blocks"] == cfg["extend"]["context_blocks"] > 0  # grown onto the shipped branch
     assert scratch["out"] == base / "model" and scratch["weights"]
     assert evaluation["baseline"] and evaluation["model"] == base / "model" and not evaluation["baseline_shards"]
     reproduce = json.loads((model_dir / "model.json").read_text())["training"]["reproduce"]
     if shipped:
         assert ran[5]["out"] == model_dir and ran[5]["weights"] and ran[5]["metrics"] == base / "eval.json"
+        commit = recipe.repo_commit()  # the round's code and config
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=recipe.REPO, capture_output=True, text=True).stdout
+        assert len(commit.split("+")[0]) == 12 and head.startswith(commit.split("+")[0])
         assert reproduce == [*card["training"]["reproduce"],
-                             "python -m recipes.default.recipe extend  # from version abc123"]
+                             f"python -m recipes.default.recipe extend  # from version abc123, at commit {commit}"]
     else:
         assert reproduce == card["training"]["reproduce"]
     assert "extend" in recipe.EXTRA_STEPS and "extend" not in recipe.STEPS

@@ -35,6 +35,27 @@ def test_compact_is_channels_last_and_computes_what_a_contiguous_copy_does():
     assert all(m.weight.is_contiguous() for m in alexnet.modules() if isinstance(m, torch.nn.Conv2d))
 
 
+def test_a_context_path_starts_at_zero_and_then_changes_the_2d_pose():
+    torch.manual_seed(0)
+    plain = models.build_model("compact", "hybrid", 9).eval()
+    grown = models.build_model("compact", "hybrid", 9, context_blocks=4).eval()
+    missing, unexpected = grown.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and missing and all(k.startswith(models.CONTEXT_PREFIX) for k in missing)
+    # 4 dilated 3x3 convolutions 64 -> 64 with batch norm, and the 1x1 output with its bias.
+    assert len(list(grown.parameters())) - len(list(plain.parameters())) == 4 * 3 + 2
+    n_extra = sum(p.numel() for p in grown.parameters()) - sum(p.numel() for p in plain.parameters())
+    assert n_extra == 4 * (64 * 64 * 9 + 2 * 64) + 64 * 64 + 64
+    convs = [m for m in grown.joints.context.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert [c.dilation[0] for c in convs] == [1, 2, 4, 1, 1] and [c.padding[0] for c in convs] == [1, 2, 4, 1, 0]
+    x = torch.rand(2, 3, 220, 220) * 255
+    with torch.no_grad():
+        torch.testing.assert_close(grown(x), plain(x), rtol=0, atol=0)
+        torch.nn.init.normal_(convs[-1].weight, std=1.0)
+        moved = grown(x) - plain(x)
+    # The logits stay; the 2D pose moves (a little: untrained heatmaps are nearly flat).
+    assert moved[:, :9].abs().max() == 0 and moved[:, 9:].abs().max() > 1e-3
+
+
 def test_normalisation_is_inside_the_net():
     net = models.build_model("compact", "classifier", 3)
     x = torch.tensor(models.IMAGE_MEAN).view(1, 3, 1, 1).expand(1, 3, 4, 4)
@@ -61,6 +82,8 @@ def test_unknown_architecture_or_head_is_refused():
         models.build_model("resnet", "classifier", 3)
     with pytest.raises(ValueError, match="head"):
         models.build_model("compact", "ranker", 3)
+    with pytest.raises(ValueError, match="hybrid"):
+        models.build_model("compact", "classifier", 3, context_blocks=1)
 
 
 def test_export_graph_sorts_scores_and_gathers_class_means():
