@@ -252,18 +252,21 @@ def extend(cfg: dict, root: Path) -> dict:
     Stage 2 flattens but has not converged, and one session's compute may not afford the whole recipe
     again: this step starts from models/default/weights.pt instead. In ROOT/extend-VERSION (VERSION: the
     starting model's): a small synthetic set of its own (config ``extend.synthesis``: overrides of
-    ``synthesis``, a new seed), the pool photos lifted with the model's own classes, and a run of
-    ``finetune``'s settings with the other ``extend`` fields over them (a new warm-up and cosine decay).
-    The run is exported with its weights and measured on the held-out photos with the mean pose beside
-    it; it replaces models/default when its 13-joint top-1 error is below the shipped card's, and its
-    card's ``reproduce`` is the old one plus this step, at the commit it ran (the config of the next round
-    may differ). Resumable like the steps it is made of.
+    ``synthesis``, a new seed, plus one per earlier round: new images each round), the pool photos
+    lifted with the model's own classes, and a run of ``finetune``'s settings with the other ``extend``
+    fields over them (a new warm-up and cosine decay; ``context_blocks`` grows the 2D branch a context
+    path the first time). The run is exported with its weights and measured on the held-out photos with
+    the mean pose beside it; it replaces models/default when its 13-joint top-1 error is below the
+    shipped card's, and its card's ``reproduce`` is the old one plus this step, at the commit it ran (the
+    config of the next round may differ). Resumable like the steps it is made of.
     Returns {"from", "to"} (px) and "shipped".
     """
     card = json.loads((MODEL_DIR / CARD_NAME).read_text())
     weights, base, key = MODEL_DIR / WEIGHTS_NAME, root / f"extend-{card['version']}", f"lsp:lspet/onnx:{card['id']}"
     more, commit = dict(cfg["extend"]), repo_commit()  # the config and code this round runs
-    synth(cfg, root, base / "shards", more.pop("synthesis"))
+    rounds = sum("recipe extend" in c for c in card["training"]["reproduce"])  # before this one
+    images = more.pop("synthesis")
+    synth(cfg, root, base / "shards", {**images, "seed": images["seed"] + rounds})
     lift(cfg, root, base, classes=weights)
     tune = {k: v for k, v in cfg["finetune"].items() if k != "synthetic_shards"}
     fit(cfg, root, base / "finetune",

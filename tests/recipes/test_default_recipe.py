@@ -144,9 +144,9 @@ def test_the_sweep_is_a_step_of_its_own_and_its_candidates_are_named_once():
         {k: c[k] for k in ("arch", "num_classes")} for c in cfg["sweep"]["candidates"]]
 
 
-@pytest.mark.parametrize("after,shipped", [(29.5, True), (31.5, False)])
+@pytest.mark.parametrize("after,shipped,rounds", [(29.5, True, 0), (31.5, False, 0), (29.5, True, 2)])
 def test_extend_trains_the_shipped_model_further_and_ships_it_only_when_better(tmp_path, monkeypatch, after,
-                                                                               shipped):
+                                                                               shipped, rounds):
     from services.synth.local import build_parser as synth_parser
 
     cfg = json.loads(recipe.CONFIG.read_text())
@@ -154,7 +154,8 @@ def test_extend_trains_the_shipped_model_further_and_ships_it_only_when_better(t
     model_dir.mkdir(parents=True)
     key = "lsp:lspet/onnx:the-model"
     card = {"id": "the-model", "version": "abc123", "metrics": {key: {"pose_2d_px": {"top1": {"all": 31.0}}}},
-            "training": {"reproduce": ["python -m recipes.default.recipe all"]}}
+            "training": {"reproduce": ["python -m recipes.default.recipe all",
+                                       *["python -m recipes.default.recipe extend  # from version x"] * rounds]}}
     (model_dir / "model.json").write_text(json.dumps(card))
     monkeypatch.setattr(recipe, "MODEL_DIR", model_dir)
     ran = []
@@ -178,7 +179,7 @@ def test_extend_trains_the_shipped_model_further_and_ships_it_only_when_better(t
     synth_args, lifted, tune, scratch, evaluation = ran[:5]
     assert synth_args["out"] == base / "shards" and synth_args["views_per_pose"] == cfg["synthesis"]["views_per_pose"]
     assert synth_args["num_poses"] == cfg["extend"]["synthesis"]["num_poses"]
-    assert synth_args["seed"] == cfg["extend"]["synthesis"]["seed"] != cfg["synthesis"]["seed"]  # new images
+    assert synth_args["seed"] == cfg["extend"]["synthesis"]["seed"] + rounds != cfg["synthesis"]["seed"]  # new images
     assert lifted["classes"] == model_dir / "weights.pt" and lifted["out"] == base / "lifted"
     assert tune["init_from"] == model_dir / "weights.pt" and tune["shards"] == [base / "lifted", base / "shards"]
     assert tune["run_dir"] == base / "finetune" and tune["lr"] == cfg["extend"]["lr"]
