@@ -36,8 +36,8 @@ class Settings(BaseSettings):
     head: Head = "classifier"
     num_classes: int = Field(5000, ge=1, description="K, the number of pose classes (paper: 5000)")
     context_blocks: int = Field(0, ge=0, le=12, description="hybrid head: dilated convolutions in the 2D branch's "
-                                "context path (0: none); a run may start from one with fewer (none): they "
-                                "start at zero")
+                                "context path (0: none); --init-from a checkpoint without them grows them, "
+                                "starting at zero")
     kmeans_batch_size: int = Field(4096, ge=16)
 
     # Optimisation.
