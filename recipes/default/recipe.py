@@ -125,6 +125,8 @@ def regressor(cfg: dict, root: Path) -> None:
 
 REPRODUCE = ["python -m scripts.make_sample_data  # the 500 held-out validation ids",
              "python -m recipes.default.recipe all  # synth, fit, lift, finetune, eval, export (each step resumable)"]
+#: The card's ``reproduce`` line of each ``extend`` round starts with this.
+EXTEND_COMMAND = "python -m recipes.default.recipe extend"
 #: The runs that ``eval`` measures: the synthetic-only run and its fine-tuned successor.
 RUNS = ("train", "finetune")
 
@@ -264,7 +266,7 @@ def extend(cfg: dict, root: Path) -> dict:
     card = json.loads((MODEL_DIR / CARD_NAME).read_text())
     weights, base, key = MODEL_DIR / WEIGHTS_NAME, root / f"extend-{card['version']}", f"lsp:lspet/onnx:{card['id']}"
     more, commit = dict(cfg["extend"]), repo_commit()  # the config and code this round runs
-    rounds = sum("recipe extend" in c for c in card["training"]["reproduce"])  # before this one
+    rounds = sum(c.startswith(EXTEND_COMMAND) for c in card["training"]["reproduce"])  # before this one
     images = more.pop("synthesis")
     synth(cfg, root, base / "shards", {**images, "seed": images["seed"] + rounds})
     lift(cfg, root, base, classes=weights)
@@ -280,8 +282,7 @@ def extend(cfg: dict, root: Path) -> dict:
     if shipped:
         export(cfg, base / "finetune", MODEL_DIR, card["id"], base / "eval.json", weights=True)
         set_reproduce(MODEL_DIR, [*card["training"]["reproduce"],
-                                  f"python -m recipes.default.recipe extend  # from version {card['version']}, "
-                                  f"at commit {commit}"])
+                                  f"{EXTEND_COMMAND}  # from version {card['version']}, at commit {commit}"])
     print(f"extend: held-out top-1 {before:.2f} -> {after:.2f} px; "
           + ("shipped to models/default" if shipped else "not shipped (no better)"))
     return {"from": before, "to": after, "shipped": shipped}

@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 Arch = Literal["alexnet", "compact"]
@@ -79,3 +79,9 @@ class Settings(BaseSettings):
     eval_batch_size: int = Field(32, ge=1)
     oracle_k: int | None = Field(None, ge=1, description="hypotheses the best-of-k oracle may pick (None: all T)")
     model_id: str | None = Field(None, description="model card id; default pose-{arch}-{head}-k{K}")
+
+    @model_validator(mode="after")
+    def _context_needs_the_hybrid_head(self) -> "Settings":
+        if self.context_blocks and self.head != "hybrid":
+            raise ValueError(f"context_blocks belong to the hybrid head's 2D branch, not to a {self.head!r} head")
+        return self

@@ -2,6 +2,7 @@ import json
 
 import pytest
 import torch
+from pydantic import ValidationError
 
 from services.train.fit import fit, load_checkpoint, lr_factor, resume_settings
 from shared.errors import DataSourceError, InvalidInputError
@@ -142,6 +143,8 @@ def test_a_run_grows_a_context_path_onto_a_branch_without_one(toy_shards, tmp_pa
         fit(toy_settings(toy_shards, tmp_path / "reshaped", head="hybrid", context_blocks=3, init_from=grown.run_dir))
     with pytest.raises(InvalidInputError, match="context_blocks"):
         resume_settings(grown.run_dir, {"context_blocks": 1})
+    with pytest.raises(ValidationError, match="hybrid"):  # refused before any work, not when the net is built
+        toy_settings(toy_shards, tmp_path / "classifier", head="classifier", context_blocks=2)
 
 
 def test_one_hot_soft_targets_train_exactly_like_hard_labels(toy_shards, tmp_path):
