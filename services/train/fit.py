@@ -52,14 +52,14 @@ from services.train.config import POSE_2D_WEIGHT, Settings
 from services.train.data import (Augment, LabelSet, ShardStream, draw_rolls, make_loader, read_labels,
                                  resolve_shards)
 from services.train.evaluate import Evaluation, answer_arrays
-from services.train.models import (CLASS_HEADS, CONTEXT_PREFIX, ExportGraph, PoseNet, build_model,
+from services.train.models import (CLASS_HEADS, GROWABLE, ExportGraph, PoseNet, build_model,
                                    encode_regression_targets, split_hybrid)
 
 CHECKPOINT_NAME = "checkpoint.pt"
 METRICS_NAME = "metrics.jsonl"
 CHECKPOINT_FORMAT = 1
 #: Settings a resumed run may not change: they define the data, the classes or the model.
-LOCKED_ON_RESUME = ("shards", "arch", "head", "num_classes", "context_blocks", "seed", "batch_size", "val_fraction",
+LOCKED_ON_RESUME = ("shards", "arch", "head", "num_classes", *GROWABLE, "seed", "batch_size", "val_fraction",
                     "roll_prob", "tilt_deg", "init_from")
 DECAY_FLOOR = 0.01  # the cosine decays to this fraction of lr, then stays
 
@@ -169,7 +169,7 @@ def classes_from_checkpoint(ckpt: dict) -> PoseClasses | None:
 
 
 def model_from_checkpoint(ckpt: dict) -> PoseNet:
-    net = build_model(ckpt["arch"], ckpt["head"], ckpt["num_classes"], ckpt.get("context_blocks", 0))
+    net = build_model(ckpt["arch"], ckpt["head"], ckpt["num_classes"], **{f: ckpt.get(f, 0) for f in GROWABLE})
     net.load_state_dict(ckpt["model"])
     return net.eval()
 
@@ -227,24 +227,26 @@ def load_init(settings: Settings) -> dict:
     """The checkpoint a fine-tuning run starts from; it must match the run's arch and head.
 
     The run takes its weights, classes (so K too) and mean pose; optimiser,
-    schedule and step start afresh. Its context blocks are the run's, or none:
-    a run may add one to a branch without (``init_weights``), not reshape one.
+    schedule and step start afresh. Each of its grown parts (``GROWABLE``:
+    context path, backbone blocks) is the run's, or none: a run may add one to
+    a network without (``init_weights``), not reshape one.
     """
     init = load_checkpoint(settings.init_from)
     for field in ("arch", "head"):
         if init[field] != getattr(settings, field):
             raise InvalidInputError(f"--init-from is a {init[field]!r} {field} but this run asks for "
                                     f"{getattr(settings, field)!r}", field=field)
-    if init.get("context_blocks", 0) not in (0, settings.context_blocks):
-        raise InvalidInputError(f"--init-from has {init['context_blocks']} context blocks but this run asks for "
-                                f"{settings.context_blocks}", field="context_blocks")
+    for field in GROWABLE:
+        if init.get(field, 0) not in (0, getattr(settings, field)):
+            raise InvalidInputError(f"--init-from has {field} {init[field]} but this run asks for "
+                                    f"{getattr(settings, field)}", field=field)
     return init
 
 
 def init_weights(net: PoseNet, state: dict) -> None:
-    """Load an ``init_from`` state into ``net``; a context path the state lacks keeps its zero start."""
+    """Load an ``init_from`` state into ``net``; a grown part the state lacks keeps its identity start."""
     missing, unexpected = net.load_state_dict(state, strict=False)
-    grown = [k for k in missing if not k.startswith(CONTEXT_PREFIX)]
+    grown = [k for k in missing if not k.startswith(tuple(GROWABLE.values()))]
     if grown or unexpected:
         raise RuntimeError(f"init_from weights do not fit: missing {grown}, unexpected {unexpected}")
 
@@ -398,7 +400,8 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
     classes = PoseClasses(np.asarray(classes_d["means_3d"]), np.asarray(classes_d["means_2d"]),
                           np.asarray(classes_d["counts"])) if classes_d is not None else None
 
-    net = build_model(settings.arch, settings.head, num_classes, settings.context_blocks).to(device)
+    net = build_model(settings.arch, settings.head, num_classes,
+                      **{f: getattr(settings, f) for f in GROWABLE}).to(device)
     optimiser = torch.optim.AdamW(net.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimiser, lambda s: lr_factor(s, settings.warmup_steps, settings.decay_steps))
@@ -445,7 +448,7 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
         save_atomic({
             "format": CHECKPOINT_FORMAT, "step": step, "epoch": epoch, "batch_in_epoch": batch_in_epoch,
             "arch": settings.arch, "head": settings.head, "num_classes": num_classes,
-            "context_blocks": settings.context_blocks, "model": net.state_dict(),
+            **{f: getattr(settings, f) for f in GROWABLE}, "model": net.state_dict(),
             "optimizer": optimiser.state_dict(), "scheduler": scheduler.state_dict(),
             "rng": rng_state(), "settings": settings.model_dump(mode="json"),
             "classes": classes_d, "mean_pose": mean_pose, "label_errors": label_errors,

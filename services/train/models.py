@@ -17,6 +17,14 @@ Backbones (``arch``):
   for one 256-wide fully connected layer. About 1.5 M parameters before the
   output layer (2.8 M in all at K = 5000) and 0.15 GFLOP per image.
 
+``backbone_blocks`` > 0 deepens either backbone: that many residual blocks
+(``Residual``: two 3x3 convolutions with batch norm, added to their input)
+after each tapped layer (``TAPS``: for ``compact`` at 28, 14 and 7 cells, about
+33 M multiply-adds and 0.29 M parameters per block and grid). The last batch
+norm of each block starts at zero gain, so a block starts as the identity: a
+trained network can grow them and carry on from where it was (``fit``'s
+``init_from``), as with the context path below.
+
 Heads (``head``):
 - ``classifier``: K logits over the pose classes (softmax, cross-entropy).
 - ``hybrid``: the classifier plus a 2D joint branch, beyond the paper. The
@@ -83,8 +91,9 @@ TAPS = {"compact": ((3, 48), (5, 96), (7, 192)), "alexnet": ((3, 96), (7, 256), 
 JOINT_BRANCH_WIDTH = 64
 #: Dilations of the hybrid branch's context path, repeated as blocks are added.
 CONTEXT_DILATIONS = (1, 2, 4)
-#: The state-dict prefix of the context path: what growing a branch adds (``fit``'s ``init_from``).
-CONTEXT_PREFIX = "joints.context."
+#: The parts a run may grow onto a network without them (``fit``'s ``init_from``): the setting that
+#: sizes each (a count; 0: none) and its state-dict prefix.
+GROWABLE = {"context_blocks": "joints.context.", "backbone_blocks": "blocks."}
 
 
 class Normalise(nn.Module):
@@ -119,6 +128,23 @@ def _alexnet_features() -> tuple[nn.Module, int]:
 def _conv_bn(cin: int, cout: int, stride: int = 1, kernel: int = 3, dilation: int = 1) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, kernel, stride, dilation * (kernel // 2), dilation, bias=False),
                          nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class Residual(nn.Module):
+    """relu(x + BN(conv(relu(BN(conv(x)))))) with 3x3 convolutions; (B, C, h, w) -> (B, C, h, w).
+
+    The last batch norm's gain starts at zero: for input after a ReLU (x >= 0)
+    the block starts as the exact identity.
+    """
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.body = nn.Sequential(_conv_bn(channels, channels),
+                                  nn.Conv2d(channels, channels, 3, padding=1, bias=False), nn.BatchNorm2d(channels))
+        nn.init.zeros_(self.body[-1].weight)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.relu(x + self.body(x))
 
 
 def _compact_features() -> tuple[nn.Module, int]:
@@ -190,9 +216,12 @@ class PoseNet(nn.Module):
     forward(image (B, 3, 220, 220) float32 RGB 0..255) -> (B, K) class logits
     (classifier), (B, 70) normalised poses (regressor), or (B, K + 28): K
     logits then the (14, 2) px 2D pose flattened (hybrid; ``split_hybrid``).
+    ``backbone_blocks`` residual blocks follow each tapped layer (``blocks``,
+    keyed by the layer's index).
     """
 
-    def __init__(self, arch: str, head: str, num_classes: int, context_blocks: int = 0) -> None:
+    def __init__(self, arch: str, head: str, num_classes: int, context_blocks: int = 0,
+                 backbone_blocks: int = 0) -> None:
         super().__init__()
         if arch not in ARCHS:
             raise ValueError(f"unknown architecture {arch!r}; choose one of {ARCHS}")
@@ -204,19 +233,23 @@ class PoseNet(nn.Module):
         self.normalise = Normalise()
         self.features, width = _alexnet_features() if arch == "alexnet" else _compact_features()
         self.output = nn.Linear(width, num_classes if head in CLASS_HEADS else REGRESSION_DIM)
+        self.blocks = nn.ModuleDict({str(i): nn.Sequential(*(Residual(c) for _ in range(backbone_blocks)))
+                                     for i, c in TAPS[arch]} if backbone_blocks else {})
         self.taps = tuple(i for i, _ in TAPS[arch]) if head == "hybrid" else ()
         self.joints = JointBranch(tuple(c for _, c in TAPS[arch]), context_blocks=context_blocks) \
             if head == "hybrid" else None
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         x = self.normalise(image)
-        if self.joints is None:
-            return self.output(self.features(x))
         maps = []
         for i, layer in enumerate(self.features):
             x = layer(x)
+            if str(i) in self.blocks:
+                x = self.blocks[str(i)](x)
             if i in self.taps:
                 maps.append(x)
+        if self.joints is None:
+            return self.output(x)
         return torch.cat([self.output(x), self.joints(maps).flatten(1)], dim=1)
 
 
@@ -226,7 +259,8 @@ def split_hybrid(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return out[:, :-n2], out[:, -n2:].reshape(-1, NUM_JOINTS, 2)
 
 
-def build_model(arch: str, head: str = "classifier", num_classes: int = 5000, context_blocks: int = 0) -> PoseNet:
+def build_model(arch: str, head: str = "classifier", num_classes: int = 5000, context_blocks: int = 0,
+                backbone_blocks: int = 0) -> PoseNet:
     """The one constructor of every model (see the module docstring).
 
     ``compact`` keeps its convolution weights channels-last: oneDNN's CPU
@@ -235,7 +269,7 @@ def build_model(arch: str, head: str = "classifier", num_classes: int = 5000, co
     normalisation it trained slower channels-last. The layout changes no value
     beyond float rounding, and checkpoints load into either layout.
     """
-    net = PoseNet(arch, head, num_classes, context_blocks)
+    net = PoseNet(arch, head, num_classes, context_blocks, backbone_blocks)
     return net.to(memory_format=torch.channels_last) if arch == "compact" else net
 
 

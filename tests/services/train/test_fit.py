@@ -119,30 +119,38 @@ def test_init_from_starts_from_the_run_weights_and_classes(trained_run, toy_shar
         fit(toy_settings(toy_shards, tmp_path / "bad2", init_from=tmp_path / "nothing"))
 
 
-def test_a_run_grows_a_context_path_onto_a_branch_without_one(toy_shards, tmp_path):
-    from services.train.models import CONTEXT_PREFIX
+def test_a_run_grows_a_context_path_and_backbone_blocks_onto_a_network_without_them(toy_shards, tmp_path):
+    from services.train.models import GROWABLE
 
     base = fit(toy_settings(toy_shards, tmp_path / "base", head="hybrid", max_steps=4))
-    # lr ~ 0: the weights it had stay, and the new path is there at its zero start.
-    fit(toy_settings(toy_shards, tmp_path / "still", head="hybrid", context_blocks=2, init_from=base.run_dir,
-                     lr=1e-12, max_steps=1, weight_decay=0.0))
+    # lr ~ 0: the weights it had stay, and the new parts are there at their identity start.
+    fit(toy_settings(toy_shards, tmp_path / "still", head="hybrid", context_blocks=2, backbone_blocks=1,
+                     init_from=base.run_dir, lr=1e-12, max_steps=1, weight_decay=0.0))
     init, still = load_checkpoint(base.run_dir), load_checkpoint(tmp_path / "still")
-    assert still["context_blocks"] == 2 and init["context_blocks"] == 0
+    assert (still["context_blocks"], still["backbone_blocks"]) == (2, 1)
+    assert (init["context_blocks"], init["backbone_blocks"]) == (0, 0)
     new = [k for k in still["model"] if k not in init["model"]]
-    assert new and all(k.startswith(CONTEXT_PREFIX) for k in new)
+    assert {k.split(".")[0] for k in new} == {"joints", "blocks"}
+    assert all(k.startswith(tuple(GROWABLE.values())) for k in new)
     for name in (n for n in init["model"] if "running_" not in n and "num_batches" not in n):
         torch.testing.assert_close(still["model"][name], init["model"][name], rtol=1e-5, atol=1e-6, msg=name)
-    out = CONTEXT_PREFIX + "2.weight"
-    assert still["model"][out].abs().max() < 1e-9
+    out = GROWABLE["context_blocks"] + "2.weight"
+    gains = [k for k in new if k.startswith("blocks.") and k.endswith("body.2.weight")]  # each block's last BN
+    assert len(gains) == 3 and all(still["model"][k].abs().max() < 1e-9 for k in [out, *gains])
     # At a real lr the path learns.
     grown = fit(toy_settings(toy_shards, tmp_path / "grown", head="hybrid", context_blocks=2,
                              init_from=base.run_dir, max_steps=4))
     assert load_checkpoint(grown.checkpoint)["model"][out].abs().max() > 1e-4
     # A path is grown from none, never reshaped; a resumed run keeps its own.
-    with pytest.raises(InvalidInputError, match="context blocks"):
+    with pytest.raises(InvalidInputError, match="context_blocks 2 but this run asks for 3"):
         fit(toy_settings(toy_shards, tmp_path / "reshaped", head="hybrid", context_blocks=3, init_from=grown.run_dir))
+    with pytest.raises(InvalidInputError, match="backbone_blocks 1 but this run asks for 2"):
+        fit(toy_settings(toy_shards, tmp_path / "deeper", head="hybrid", context_blocks=2, backbone_blocks=2,
+                         init_from=tmp_path / "still"))
     with pytest.raises(InvalidInputError, match="context_blocks"):
         resume_settings(grown.run_dir, {"context_blocks": 1})
+    with pytest.raises(InvalidInputError, match="backbone_blocks"):
+        resume_settings(grown.run_dir, {"backbone_blocks": 1})
     with pytest.raises(ValidationError, match="hybrid"):  # refused before any work, not when the net is built
         toy_settings(toy_shards, tmp_path / "classifier", head="classifier", context_blocks=2)
 

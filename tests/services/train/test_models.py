@@ -40,7 +40,7 @@ def test_a_context_path_starts_at_zero_and_then_changes_the_2d_pose():
     plain = models.build_model("compact", "hybrid", 9).eval()
     grown = models.build_model("compact", "hybrid", 9, context_blocks=4).eval()
     missing, unexpected = grown.load_state_dict(plain.state_dict(), strict=False)
-    assert not unexpected and missing and all(k.startswith(models.CONTEXT_PREFIX) for k in missing)
+    assert not unexpected and missing and all(k.startswith(models.GROWABLE["context_blocks"]) for k in missing)
     # 4 dilated 3x3 convolutions 64 -> 64 with batch norm, and the 1x1 output with its bias.
     assert len(list(grown.parameters())) - len(list(plain.parameters())) == 4 * 3 + 2
     n_extra = sum(p.numel() for p in grown.parameters()) - sum(p.numel() for p in plain.parameters())
@@ -54,6 +54,28 @@ def test_a_context_path_starts_at_zero_and_then_changes_the_2d_pose():
         moved = grown(x) - plain(x)
     # The logits stay; the 2D pose moves (a little: untrained heatmaps are nearly flat).
     assert moved[:, :9].abs().max() == 0 and moved[:, 9:].abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("arch,head", [("compact", "hybrid"), ("compact", "regressor"), ("alexnet", "classifier")])
+def test_backbone_blocks_start_as_the_identity_and_then_change_every_output(arch, head):
+    torch.manual_seed(0)
+    plain = models.build_model(arch, head, 9).eval()
+    grown = models.build_model(arch, head, 9, backbone_blocks=2).eval()
+    missing, unexpected = grown.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and missing and all(k.startswith(models.GROWABLE["backbone_blocks"]) for k in missing)
+    # Two blocks after each tapped layer, each two 3x3 convolutions C -> C (no bias) with batch norm.
+    channels = [c for _, c in models.TAPS[arch]]
+    n_extra = sum(p.numel() for p in grown.parameters()) - sum(p.numel() for p in plain.parameters())
+    assert n_extra == sum(2 * 2 * (c * c * 9 + 2 * c) for c in channels)
+    assert sorted(grown.blocks) == sorted(str(i) for i, _ in models.TAPS[arch])
+    x = torch.rand(2, 3, 220, 220) * 255
+    with torch.no_grad():
+        torch.testing.assert_close(grown(x), plain(x), rtol=0, atol=0)
+        for block in grown.blocks.values():
+            for residual in block:
+                torch.nn.init.normal_(residual.body[-1].weight, std=1.0)
+        moved = (grown(x) - plain(x)).abs()
+    assert (moved.amax(dim=0) > 0).all()  # every output (logits, 2D pose) now depends on them
 
 
 def test_normalisation_is_inside_the_net():
