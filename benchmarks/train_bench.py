@@ -4,6 +4,7 @@
     python benchmarks/train_bench.py --steps 5 --batch-size 16 --num-classes 5000 --threads 2
     python benchmarks/train_bench.py --archs compact --precision fp32 bf16
     python benchmarks/train_bench.py --archs compact --context-blocks 0 3
+    python benchmarks/train_bench.py --archs compact --context-blocks 3 --backbone-blocks 0 1
 
 Per (architecture, head):
 - training images/s: AdamW steps (forward, loss, backward, update) on
@@ -12,7 +13,9 @@ Per (architecture, head):
   pass under bfloat16 autocast; bf16 is fast only where the CPU has
   AVX-512 BF16 or AMX, which the header line reports).
 - ``--context-blocks``: the hybrid head once per number of context blocks in
-  its 2D branch (``models``; row ``hybrid+cN``).
+  its 2D branch (``models``; row ``hybrid+cN``); ``--backbone-blocks``: every
+  head once per number of residual blocks after each tapped backbone layer
+  (row suffix ``+bM``), crossed with the context blocks.
 - the data path: images/s of ``ShardStream`` decoding and augmenting a toy
   shard set (one process, no DataLoader workers), shared by every model.
 - ONNX inference: ``ExportGraph`` (softmax, top-k, class-mean gather) exported
@@ -52,9 +55,10 @@ MODELS = tuple((arch, head) for arch in ("compact", "alexnet") for head in ("cla
 
 
 def train_speed(arch: str, head: str, k: int, batch: int, steps: int, precision: str = "fp32",
-                context_blocks: int = 0) -> float:
+                grown: dict | None = None) -> float:
+    """Training images/s; ``grown``: build_model's growable parts (``models.GROWABLE``)."""
     torch.manual_seed(0)
-    net = build_model(arch, head, k, context_blocks).train()
+    net = build_model(arch, head, k, **(grown or {})).train()
     opt = torch.optim.AdamW(net.parameters(), lr=1e-4)
     data = {"image": torch.randint(0, 256, (batch, 3, 220, 220), dtype=torch.uint8),
             "label": torch.randint(0, k, (batch,)), "pose_3d": torch.randn(batch, 14, 3) * 300,
@@ -72,9 +76,9 @@ def train_speed(arch: str, head: str, k: int, batch: int, steps: int, precision:
     return batch * len(times) / sum(times)
 
 
-def onnx_speed(arch: str, head: str, k: int, threads: int, folder: Path, context_blocks: int = 0) -> dict:
+def onnx_speed(arch: str, head: str, k: int, threads: int, folder: Path, grown: dict | None = None) -> dict:
     torch.manual_seed(0)
-    net = build_model(arch, head, k, context_blocks).eval()
+    net = build_model(arch, head, k, **(grown or {})).eval()
     graph = ExportGraph(net) if head == "regressor" else ExportGraph(net, torch.randn(k, 14, 3),
                                                                      torch.randn(k, 14, 2))
     path = folder / f"{arch}-{head}.onnx"
@@ -118,6 +122,8 @@ def main() -> None:
                         help="training arithmetic, one column each")
     parser.add_argument("--context-blocks", nargs="+", type=int, default=[0],
                         help="hybrid head: context blocks of its 2D branch, one row each")
+    parser.add_argument("--backbone-blocks", nargs="+", type=int, default=[0],
+                        help="residual blocks after each tapped backbone layer, one row each")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore")
@@ -127,14 +133,16 @@ def main() -> None:
         for arch, head in MODELS:
             if arch not in args.archs:
                 continue
-            for blocks in args.context_blocks if head == "hybrid" else [0]:
-                params = sum(p.numel() for p in build_model(arch, head, args.num_classes, blocks).parameters())
-                row = {"arch": arch, "head": head + (f"+c{blocks}" if blocks else ""), "context_blocks": blocks,
-                       "params_m": round(params / 1e6, 2), "train_images_per_s": {
+            for grown in ({"context_blocks": c, "backbone_blocks": b}
+                          for c in (args.context_blocks if head == "hybrid" else [0]) for b in args.backbone_blocks):
+                params = sum(p.numel() for p in build_model(arch, head, args.num_classes, **grown).parameters())
+                name = head + "".join(f"+{f[0]}{n}" for f, n in grown.items() if n)
+                row = {"arch": arch, "head": name, **grown, "params_m": round(params / 1e6, 2),
+                       "train_images_per_s": {
                            precision: round(train_speed(arch, head, args.num_classes, args.batch_size, args.steps,
-                                                        precision, blocks), 1)
+                                                        precision, grown), 1)
                            for precision in args.precision}}
-                row.update(onnx_speed(arch, head, args.num_classes, args.threads, Path(tmp), blocks))
+                row.update(onnx_speed(arch, head, args.num_classes, args.threads, Path(tmp), grown))
                 rows.append(row)
     cpu = platform.processor() or platform.machine()
     native_bf16 = resolve_precision("auto", torch.device("cpu")) is not None

@@ -243,6 +243,11 @@ def load_init(settings: Settings) -> dict:
     return init
 
 
+def grown_parts(settings: Settings) -> dict[str, int]:
+    """The run's size of each growable part (``GROWABLE``), as build_model and checkpoints take them."""
+    return {field: getattr(settings, field) for field in GROWABLE}
+
+
 def init_weights(net: PoseNet, state: dict) -> None:
     """Load an ``init_from`` state into ``net``; a grown part the state lacks keeps its identity start."""
     missing, unexpected = net.load_state_dict(state, strict=False)
@@ -400,8 +405,7 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
     classes = PoseClasses(np.asarray(classes_d["means_3d"]), np.asarray(classes_d["means_2d"]),
                           np.asarray(classes_d["counts"])) if classes_d is not None else None
 
-    net = build_model(settings.arch, settings.head, num_classes,
-                      **{f: getattr(settings, f) for f in GROWABLE}).to(device)
+    net = build_model(settings.arch, settings.head, num_classes, **grown_parts(settings)).to(device)
     optimiser = torch.optim.AdamW(net.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimiser, lambda s: lr_factor(s, settings.warmup_steps, settings.decay_steps))
@@ -448,7 +452,7 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
         save_atomic({
             "format": CHECKPOINT_FORMAT, "step": step, "epoch": epoch, "batch_in_epoch": batch_in_epoch,
             "arch": settings.arch, "head": settings.head, "num_classes": num_classes,
-            **{f: getattr(settings, f) for f in GROWABLE}, "model": net.state_dict(),
+            **grown_parts(settings), "model": net.state_dict(),
             "optimizer": optimiser.state_dict(), "scheduler": scheduler.state_dict(),
             "rng": rng_state(), "settings": settings.model_dump(mode="json"),
             "classes": classes_d, "mean_pose": mean_pose, "label_errors": label_errors,
