@@ -19,8 +19,9 @@ Backbones (``arch``):
 
 ``backbone_blocks`` > 0 deepens either backbone: that many residual blocks
 (``Residual``: two 3x3 convolutions with batch norm, added to their input)
-after each tapped layer (``TAPS``: for ``compact`` at 28, 14 and 7 cells, about
-33 M multiply-adds and 0.29 M parameters per block and grid). The last batch
+after each tapped layer (``TAPS``: for ``compact`` at 28, 14 and 7 cells; per
+block about 33 M multiply-adds at each grid, as channels double where cells
+halve, and 0.04, 0.17 and 0.66 M parameters). The last batch
 norm of each block starts at zero gain, so a block starts as the identity: a
 trained network can grow them and carry on from where it was (``fit``'s
 ``init_from``), as with the context path below.
