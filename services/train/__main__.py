@@ -64,6 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_eval.add_argument("--split", choices=("train", "val", "all"), default="val", help="shard split")
     p_eval.add_argument("--lsp", type=Path, help="a real image set in LSP format (images/ + joints.mat)")
     p_eval.add_argument("--include-ids", type=Path, help="JSON file: evaluate only these ids")
+    p_eval.add_argument("--exclude-ids", type=Path, help="JSON file: leave these ids of --lsp out")
     p_eval.add_argument("--out", type=Path, help="write the results as JSON here")
     _add_settings_options(p_eval, ("shards", "val_fraction", "eval_batch_size", "oracle_k", "device"))
 
@@ -121,7 +122,7 @@ def _run(name: str, args: dict, command: str) -> int:
             model_dir=args["model"], checkpoint=args["checkpoint"], baseline=args["baseline"],
             shards=args.get("shards", defaults.shards), split=args["split"], baseline_shards=args["baseline_shards"],
             val_fraction=args.get("val_fraction", defaults.val_fraction), lsp=args["lsp"],
-            include_ids=args["include_ids"], out=args["out"],
+            include_ids=args["include_ids"], exclude_ids=args["exclude_ids"], out=args["out"],
             batch_size=args.get("eval_batch_size", defaults.eval_batch_size),
             k=args.get("oracle_k", defaults.oracle_k),
             device=args.get("device", defaults.device), mediapipe=args["mediapipe"])

@@ -378,7 +378,7 @@ def run_eval(model_dir: Path | None = None, checkpoint: Path | None = None, base
              shards: Sequence[Path] = (), split: str = "val", val_fraction: float = 0.05,
              lsp: Path | None = None, include_ids: Path | None = None, out: Path | None = None,
              batch_size: int = 32, k: int | None = None, device: str = "auto", mediapipe: bool = False,
-             baseline_shards: Sequence[Path] = ()) -> dict:
+             baseline_shards: Sequence[Path] = (), exclude_ids: Path | None = None) -> dict:
     """The ``eval`` command: every requested predictor on every requested data set.
 
     Predictors: the ONNX model in ``model_dir``, the torch ``checkpoint``,
@@ -388,7 +388,8 @@ def run_eval(model_dir: Path | None = None, checkpoint: Path | None = None, base
     ``mediapipe`` MediaPipe BlazePose (``MediaPipePredictor``; its summaries
     add "no_detection", the crops where it found no person). Data: the
     ``split`` of ``shards`` and the LSP-format folder ``lsp`` (restricted to
-    the ids of the ``include_ids`` JSON file when given). Returns
+    the ids of the ``include_ids`` JSON file when given, without those of
+    ``exclude_ids``: e.g. every photo but the held-out ones). Returns
     {"results": {"{data}/{predictor}": summary}, "table": str}; writes it to
     ``out`` as JSON when given.
     """
@@ -423,6 +424,8 @@ def run_eval(model_dir: Path | None = None, checkpoint: Path | None = None, base
         raise InvalidInputError("nothing to evaluate: give a model directory, a checkpoint or a baseline")
     if not shards and lsp is None:
         raise InvalidInputError("no data to evaluate on: give shard directories and/or an LSP folder")
+    if exclude_ids is not None and lsp is None:
+        raise InvalidInputError("exclude_ids leaves photos out of an LSP folder: give one", field="exclude_ids")
     ids = read_id_list(include_ids) if include_ids is not None else None
     results: dict[str, dict] = {}
     if shards:
@@ -435,7 +438,8 @@ def run_eval(model_dir: Path | None = None, checkpoint: Path | None = None, base
     if lsp is not None:
         from shared.sources import load_pool
 
-        pool = load_pool([("lsp", Path(lsp))], mirror=False)
+        pool = load_pool([("lsp", Path(lsp))], mirror=False,
+                         exclude_ids=read_id_list(exclude_ids) if exclude_ids is not None else None)
         for p in predictors:
             summary = _counting_misses(p, lambda: evaluate_pool(p, pool, ids, batch_size, k))
             summary["pool_stats"] = dict(pool.stats)  # what the loader's annotation filters dropped

@@ -35,7 +35,7 @@ def eval_job(**options) -> dict:
     """Evaluate; ``options`` are those of ``evaluate.run_eval`` (paths as strings allowed)."""
     from services.train.evaluate import run_eval
 
-    paths = ("model_dir", "checkpoint", "lsp", "include_ids", "out")
+    paths = ("model_dir", "checkpoint", "lsp", "include_ids", "exclude_ids", "out")
     options = {k: Path(v) if k in paths and v is not None else v for k, v in options.items()}
     for key in ("shards", "baseline_shards"):
         if key in options:

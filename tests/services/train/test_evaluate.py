@@ -161,6 +161,18 @@ def test_run_eval_on_the_in_repo_lsp_sample(trained_run, tmp_path):
     (res,) = report["results"].values()
     assert res["samples"] + res["skipped"]["too_few_visible_joints"] == 20
     assert 0 < res["pose_2d_px"]["top1"]["all"] < 220
+    # Every photo but those 20 (the held-out set's complement, as for the pool photos).
+    rest = evaluate.run_eval(model_dir=tmp_path / "model", lsp=folder, exclude_ids=ids)
+    (res,) = rest["results"].values()
+    assert res["samples"] + res["skipped"]["too_few_visible_joints"] == len(pool.ids) - 20
+    assert res["pool_stats"]["lspet-sample/excluded"] == 20
+    first5 = tmp_path / "first5.json"
+    first5.write_text(json.dumps(list(pool.ids[:5])))
+    both = evaluate.run_eval(model_dir=tmp_path / "model", lsp=folder, include_ids=ids, exclude_ids=first5)
+    (res,) = both["results"].values()
+    assert res["samples"] + res["skipped"]["too_few_visible_joints"] == 15
+    with pytest.raises(InvalidInputError, match="LSP folder"):
+        evaluate.run_eval(model_dir=tmp_path / "model", shards=[folder], exclude_ids=ids)
 
 
 def test_the_baseline_can_come_from_shards_it_is_not_evaluated_on(toy_shards):
