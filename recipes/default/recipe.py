@@ -257,11 +257,11 @@ def extend(cfg: dict, root: Path) -> dict:
     ``synthesis``, a new seed, plus one per earlier round: new images each round), the pool photos
     lifted with the model's own classes, and a run of ``finetune``'s settings with the other ``extend``
     fields over them (a new warm-up and cosine decay; ``context_blocks`` and ``backbone_blocks`` grow the
-    network a context path and residual blocks the first time they appear). The run is exported with its
-    weights and measured on the held-out photos with the mean pose beside it; it replaces models/default
-    when its 13-joint top-1 error is below the shipped card's, and its card's ``reproduce`` is the old one
-    plus this step, at the commit it ran (the config of the next round may differ). Resumable like the
-    steps it is made of.
+    network a context path and residual blocks the first time they appear, and more blocks when raised).
+    The run is exported with its weights and measured on the held-out photos with the mean pose beside
+    it; it replaces models/default when its 13-joint top-1 error is below the shipped card's, and its
+    card's ``reproduce`` is the old one plus this step, at the commit it ran (the config of the next round
+    may differ). Resumable like the steps it is made of.
     Returns {"from", "to"} (px) and "shipped".
     """
     card = json.loads((MODEL_DIR / CARD_NAME).read_text())

@@ -39,8 +39,8 @@ class Settings(BaseSettings):
                                 "context path (0: none); --init-from a checkpoint without them grows them, "
                                 "starting at zero")
     backbone_blocks: int = Field(0, ge=0, le=4, description="residual blocks after each tapped backbone layer "
-                                 "(0: none); --init-from a checkpoint without them grows them, each starting as "
-                                 "the identity")
+                                 "(0: none); --init-from a checkpoint with fewer (or none) appends the rest, each "
+                                 "starting as the identity")
     kmeans_batch_size: int = Field(4096, ge=16)
 
     # Optimisation.

@@ -52,7 +52,7 @@ from services.train.config import POSE_2D_WEIGHT, Settings
 from services.train.data import (Augment, LabelSet, ShardStream, draw_rolls, make_loader, read_labels,
                                  resolve_shards)
 from services.train.evaluate import Evaluation, answer_arrays
-from services.train.models import (CLASS_HEADS, GROWABLE, ExportGraph, PoseNet, build_model,
+from services.train.models import (APPENDABLE, CLASS_HEADS, GROWABLE, ExportGraph, PoseNet, build_model,
                                    encode_regression_targets, split_hybrid)
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -229,7 +229,8 @@ def load_init(settings: Settings) -> dict:
     The run takes its weights, classes (so K too) and mean pose; optimiser,
     schedule and step start afresh. Each of its grown parts (``GROWABLE``:
     context path, backbone blocks) is the run's, or none: a run may add one to
-    a network without (``init_weights``), not reshape one.
+    a network without (``init_weights``), not reshape one; the backbone blocks
+    may also be fewer than the run's (``APPENDABLE``: the run appends the rest).
     """
     init = load_checkpoint(settings.init_from)
     for field in ("arch", "head"):
@@ -237,9 +238,9 @@ def load_init(settings: Settings) -> dict:
             raise InvalidInputError(f"--init-from is a {init[field]!r} {field} but this run asks for "
                                     f"{getattr(settings, field)!r}", field=field)
     for field in GROWABLE:
-        if init.get(field, 0) not in (0, getattr(settings, field)):
-            raise InvalidInputError(f"--init-from has {field} {init[field]} but this run asks for "
-                                    f"{getattr(settings, field)}", field=field)
+        have, want = init.get(field, 0), getattr(settings, field)
+        if have not in (0, want) and not (field in APPENDABLE and have < want):
+            raise InvalidInputError(f"--init-from has {field} {have} but this run asks for {want}", field=field)
     return init
 
 

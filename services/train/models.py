@@ -23,8 +23,8 @@ after each tapped layer (``TAPS``: for ``compact`` at 28, 14 and 7 cells; per
 block about 33 M multiply-adds at each grid, as channels double where cells
 halve, and 0.04, 0.17 and 0.66 M parameters). The last batch
 norm of each block starts at zero gain, so a block starts as the identity: a
-trained network can grow them and carry on from where it was (``fit``'s
-``init_from``), as with the context path below.
+trained network can grow them, or more of them after those it has, and carry
+on from where it was (``fit``'s ``init_from``), as with the context path below.
 
 Heads (``head``):
 - ``classifier``: K logits over the pose classes (softmax, cross-entropy).
@@ -95,6 +95,9 @@ CONTEXT_DILATIONS = (1, 2, 4)
 #: The parts a run may grow onto a network without them (``fit``'s ``init_from``): the setting that
 #: sizes each (a count; 0: none) and its state-dict prefix.
 GROWABLE = {"context_blocks": "joints.context.", "backbone_blocks": "blocks."}
+#: The growable parts a run may also lengthen: a new residual block goes after those there, at its
+#: identity start. (The context path may not: its zero-start output convolution comes last.)
+APPENDABLE = ("backbone_blocks",)
 
 
 class Normalise(nn.Module):

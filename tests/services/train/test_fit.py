@@ -119,7 +119,7 @@ def test_init_from_starts_from_the_run_weights_and_classes(trained_run, toy_shar
         fit(toy_settings(toy_shards, tmp_path / "bad2", init_from=tmp_path / "nothing"))
 
 
-def test_a_run_grows_a_context_path_and_backbone_blocks_onto_a_network_without_them(toy_shards, tmp_path):
+def test_a_run_grows_a_context_path_and_backbone_blocks_onto_a_network_with_fewer(toy_shards, tmp_path):
     from services.train.models import GROWABLE
 
     base = fit(toy_settings(toy_shards, tmp_path / "base", head="hybrid", max_steps=4))
@@ -144,9 +144,19 @@ def test_a_run_grows_a_context_path_and_backbone_blocks_onto_a_network_without_t
     # A path is grown from none, never reshaped; a resumed run keeps its own.
     with pytest.raises(InvalidInputError, match="context_blocks 2 but this run asks for 3"):
         fit(toy_settings(toy_shards, tmp_path / "reshaped", head="hybrid", context_blocks=3, init_from=grown.run_dir))
-    with pytest.raises(InvalidInputError, match="backbone_blocks 1 but this run asks for 2"):
-        fit(toy_settings(toy_shards, tmp_path / "deeper", head="hybrid", context_blocks=2, backbone_blocks=2,
-                         init_from=tmp_path / "still"))
+    # Backbone blocks may be appended after those there (each at its identity start), not taken away.
+    fit(toy_settings(toy_shards, tmp_path / "deeper", head="hybrid", context_blocks=2, backbone_blocks=3,
+                     init_from=tmp_path / "still", lr=1e-12, max_steps=1, weight_decay=0.0))
+    deeper = load_checkpoint(tmp_path / "deeper")
+    appended = sorted(k for k in deeper["model"] if k not in still["model"])
+    assert {k.split(".")[2] for k in appended} == {"1", "2"}  # blocks.TAP.INDEX...: after block 0
+    assert all(k.startswith(GROWABLE["backbone_blocks"]) for k in appended)
+    assert all(deeper["model"][k].abs().max() < 1e-9 for k in appended if k.endswith("body.2.weight"))
+    for name in (n for n in still["model"] if "running_" not in n and "num_batches" not in n):
+        torch.testing.assert_close(deeper["model"][name], still["model"][name], rtol=1e-5, atol=1e-6, msg=name)
+    with pytest.raises(InvalidInputError, match="backbone_blocks 3 but this run asks for 2"):
+        fit(toy_settings(toy_shards, tmp_path / "shallower", head="hybrid", context_blocks=2, backbone_blocks=2,
+                         init_from=tmp_path / "deeper"))
     with pytest.raises(InvalidInputError, match="context_blocks"):
         resume_settings(grown.run_dir, {"context_blocks": 1})
     with pytest.raises(InvalidInputError, match="backbone_blocks"):

@@ -78,6 +78,19 @@ def test_backbone_blocks_start_as_the_identity_and_then_change_every_output(arch
     assert (moved.amax(dim=0) > 0).all()  # every output (logits, 2D pose) now depends on them
 
 
+def test_backbone_blocks_appended_after_trained_ones_start_as_the_identity():
+    torch.manual_seed(0)
+    one = models.build_model("compact", "hybrid", 9, backbone_blocks=1).eval()
+    for block in one.blocks.values():  # as if trained: block 0 no longer the identity
+        torch.nn.init.normal_(block[0].body[-1].weight, std=1.0)
+    three = models.build_model("compact", "hybrid", 9, backbone_blocks=3).eval()
+    missing, unexpected = three.load_state_dict(one.state_dict(), strict=False)
+    assert not unexpected and {k.split(".")[2] for k in missing} == {"1", "2"}
+    x = torch.rand(2, 3, 220, 220) * 255
+    with torch.no_grad():
+        torch.testing.assert_close(three(x), one(x), rtol=0, atol=0)
+
+
 def test_normalisation_is_inside_the_net():
     net = models.build_model("compact", "classifier", 3)
     x = torch.tensor(models.IMAGE_MEAN).view(1, 3, 1, 1).expand(1, 3, 4, 4)
