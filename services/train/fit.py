@@ -168,8 +168,13 @@ def classes_from_checkpoint(ckpt: dict) -> PoseClasses | None:
     return PoseClasses(np.asarray(c["means_3d"]), np.asarray(c["means_2d"]), np.asarray(c["counts"]))
 
 
+def checkpoint_parts(ckpt: dict) -> dict[str, int]:
+    """A checkpoint's size of each growable part (0: one written before the part existed)."""
+    return {field: ckpt.get(field, 0) for field in GROWABLE}
+
+
 def model_from_checkpoint(ckpt: dict) -> PoseNet:
-    net = build_model(ckpt["arch"], ckpt["head"], ckpt["num_classes"], **{f: ckpt.get(f, 0) for f in GROWABLE})
+    net = build_model(ckpt["arch"], ckpt["head"], ckpt["num_classes"], **checkpoint_parts(ckpt))
     net.load_state_dict(ckpt["model"])
     return net.eval()
 
@@ -237,8 +242,8 @@ def load_init(settings: Settings) -> dict:
         if init[field] != getattr(settings, field):
             raise InvalidInputError(f"--init-from is a {init[field]!r} {field} but this run asks for "
                                     f"{getattr(settings, field)!r}", field=field)
-    for field in GROWABLE:
-        have, want = init.get(field, 0), getattr(settings, field)
+    for field, have in checkpoint_parts(init).items():
+        want = getattr(settings, field)
         if have not in (0, want) and not (field in APPENDABLE and have < want):
             raise InvalidInputError(f"--init-from has {field} {have} but this run asks for {want}", field=field)
     return init
