@@ -14,7 +14,7 @@ OPENBLAS_NUM_THREADS=1 "$PY" benchmarks/synth_workers_bench.py | tee "$out/synth
 "$PY" benchmarks/train_bench.py --archs compact --steps 10 --batch-size 64 --num-classes 1000 --precision fp32 bf16 \
     | tee "$out/train_precision.txt"
 "$PY" benchmarks/train_bench.py --archs compact --steps 10 --batch-size 64 --num-classes 1000 --precision bf16 \
-    --context-blocks 0 3 --backbone-blocks 0 1 | tee "$out/train_grown.txt"
+    --context-blocks 0 3 --backbone-blocks 0 1 2 | tee "$out/train_grown.txt"
 "$PY" benchmarks/infer_load.py --model-dir models/default --duration 10 | tee "$out/infer_load.txt"
 "$PY" benchmarks/pose_coverage.py --k 500 1000 2000 | tee "$out/pose_coverage.txt"
 "$PY" benchmarks/crop_variants.py --model-dir models/default | tee "$out/crop_variants.txt"
