@@ -256,7 +256,9 @@ def extend(cfg: dict, root: Path) -> dict:
     starting model's): a small synthetic set of its own (config ``extend.synthesis``: overrides of
     ``synthesis``, a new seed, plus one per earlier round: new images each round), the pool photos
     lifted with the model's own classes, and a run of ``finetune``'s settings with the other ``extend``
-    fields over them (a new warm-up and cosine decay; ``context_blocks`` and ``backbone_blocks`` grow the
+    fields over them (its ``seed`` plus one per earlier round too: augmentation is drawn from (seed, epoch,
+    sample id) and the lifted photos keep their ids, so one seed would replay the same augmented copies
+    every round; a new warm-up and cosine decay; ``context_blocks`` and ``backbone_blocks`` grow the
     network a context path and residual blocks the first time they appear, and more blocks when raised).
     The run is exported with its weights and measured on the held-out photos with the mean pose beside
     it; it replaces models/default when its 13-joint top-1 error is below the shipped card's, and its
@@ -272,8 +274,9 @@ def extend(cfg: dict, root: Path) -> dict:
     synth(cfg, root, base / "shards", {**images, "seed": images["seed"] + rounds})
     lift(cfg, root, base, classes=weights)
     tune = {k: v for k, v in cfg["finetune"].items() if k != "synthetic_shards"}
-    fit(cfg, root, base / "finetune",
-        {**tune, **more, "init_from": weights, "shards": [base / "lifted", base / "shards"]})
+    fit(cfg, root, base / "finetune",  # a new fit seed too: new augmentation draws for the same pool photos
+        {**tune, **more, "seed": more["seed"] + rounds, "init_from": weights,
+         "shards": [base / "lifted", base / "shards"]})
     if not (base / "eval.json").exists():
         export(cfg, base / "finetune", base / "model", card["id"], weights=True)
         eval_real(cfg, base / "model", base / "eval.json", "--baseline")  # the mean pose: from weights.pt

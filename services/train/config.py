@@ -61,6 +61,8 @@ class Settings(BaseSettings):
     flip_prob: float = Field(0.5, ge=0.0, le=1.0)
     colour_jitter: float = Field(0.2, ge=0.0, lt=1.0, description="max relative gain per channel")
     scale_jitter: float = Field(0.1, ge=0.0, lt=0.5, description="max relative zoom about the centre")
+    shift_jitter: float = Field(0.0, ge=0.0, lt=0.5, description="max shift of the content along each axis, as a "
+                                "share of the crop's side (a person off the crop's centre)")
     roll_prob: float = Field(0.0, ge=0.0, le=1.0, description="share of samples whose camera rolls by any angle "
                              "(the classes are fitted on poses rolled the same way)")
     tilt_deg: float = Field(0.0, ge=0.0, le=180.0, description="the other samples' camera tilts by up to this, degrees")

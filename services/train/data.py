@@ -38,8 +38,10 @@ Choices where the paper is silent (written down here, as DESIGN.md asks):
   border is reflected): with probability ``roll_prob`` uniform over the full
   circle, else a tilt uniform in +-``tilt_deg``. The paper's views have no
   roll; real photos do (tilted cameras, people upside down in flips and
-  falls). Then a mild zoom about the image centre (2D labels follow; the 3D
-  pose, being torso-centred and in mm, does not change) and a per-channel
+  falls). Then a mild zoom about the image centre and, when ``shift_jitter``
+  is set, a shift of the content by up to that share of the side along each
+  axis (the person is rarely centred in a user's crop; 2D labels follow; the
+  3D pose, being torso-centred and in mm, does not change), and a per-channel
   colour gain.
 - **Soft targets** (``soft_label_px`` > 0) for lifted real photos
   (``services.train.lift``; a label with a ``lifted`` entry): after
@@ -90,9 +92,10 @@ class Augment:
     scale_jitter: float = 0.1
     roll_prob: float = 0.0
     tilt_deg: float = 0.0
+    shift_jitter: float = 0.0
 
 
-NO_AUGMENT = Augment(0.0, 0.0, 0.0, 0.0, 0.0)
+NO_AUGMENT = Augment(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 def draw_rolls(aug: Augment, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
@@ -243,11 +246,13 @@ def roll_sample(image: np.ndarray, pose_2d: np.ndarray, pose_3d: np.ndarray, rol
     return out, pose_2d.astype(np.float32), pose_3d.astype(np.float32)
 
 
-def zoom_sample(image: np.ndarray, pose_2d: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
-    """Zoom an (H, W, 3) image by ``scale`` about its centre; (14, 2) px follows."""
+def zoom_sample(image: np.ndarray, pose_2d: np.ndarray, scale: float, shift: tuple[float, float] = (0.0, 0.0)
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Zoom an (H, W, 3) image by ``scale`` about its centre, then move its content by ``shift`` (dx, dy) px;
+    (14, 2) px follows. The border is black."""
     h, w = image.shape[:2]
     cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
-    affine = np.array([[scale, 0.0, cx * (1 - scale)], [0.0, scale, cy * (1 - scale)]])
+    affine = np.array([[scale, 0.0, cx * (1 - scale) + shift[0]], [0.0, scale, cy * (1 - scale) + shift[1]]])
     out = cv2.warpAffine(image, affine, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                          borderValue=0)
     return out, apply_affine(pose_2d, affine).astype(np.float32)
@@ -269,9 +274,12 @@ def augment_sample(image: np.ndarray, pose_2d: np.ndarray, pose_3d: np.ndarray, 
         roll = float(draw_rolls(aug, rng))
         if roll != 0.0:
             image, pose_2d, pose_3d = roll_sample(image, pose_2d, pose_3d, roll)
-    if aug.scale_jitter > 0:
-        image, pose_2d = zoom_sample(image, pose_2d, float(rng.uniform(1 - aug.scale_jitter,
-                                                                       1 + aug.scale_jitter)))
+    if aug.scale_jitter > 0 or aug.shift_jitter > 0:
+        # Each draw only when asked for: runs without a shift keep their random streams.
+        scale = float(rng.uniform(1 - aug.scale_jitter, 1 + aug.scale_jitter)) if aug.scale_jitter > 0 else 1.0
+        shift = (rng.uniform(-aug.shift_jitter, aug.shift_jitter, 2) * image.shape[1::-1]
+                 if aug.shift_jitter > 0 else (0.0, 0.0))
+        image, pose_2d = zoom_sample(image, pose_2d, scale, (float(shift[0]), float(shift[1])))
     if aug.colour_jitter > 0:
         image = jitter_colour(image, rng.uniform(1 - aug.colour_jitter, 1 + aug.colour_jitter, 3))
     return image, pose_2d, pose_3d, visible, flipped

@@ -194,6 +194,32 @@ def test_zoom_moves_the_2d_pose_with_the_image():
     np.testing.assert_allclose(moved[0], [109.5 + 1.1 * (60 - 109.5), 109.5 + 1.1 * (50 - 109.5)])
 
 
+def test_shift_moves_the_content_and_the_2d_pose_by_whole_pixels():
+    image = np.zeros((220, 220, 3), np.uint8)
+    image[50, 60] = 255
+    pose = np.tile([[60.0, 50.0]], (14, 1))
+    shifted, moved = data.zoom_sample(image, pose, 1.0, (11.0, -7.0))
+    np.testing.assert_allclose(moved[0], [71.0, 43.0])
+    assert shifted[43, 71].max() == 255 and shifted[50, 60].max() == 0
+    assert shifted[:, :11].max() == 0  # the border that came in is black
+
+
+def test_shift_jitter_stays_in_range_and_leaves_other_runs_streams_alone():
+    image = np.zeros((220, 220, 3), np.uint8)
+    pose_2d, pose_3d, vis = np.full((14, 2), 110.0, np.float32), np.zeros((14, 3), np.float32), np.ones(14)
+    shifts = [data.augment_sample(image, pose_2d, pose_3d, vis, data.Augment(0.0, 0.0, 0.0, shift_jitter=0.05),
+                                  np.random.default_rng(i))[1][0] - 110.0 for i in range(200)]
+    assert np.abs(shifts).max() <= 0.05 * 220 + 1e-4 and np.abs(shifts).max() > 0.9 * 0.05 * 220
+    # Without a shift the draws are those of the code before it: flip, zoom, colour gains, in that order.
+    rng, aug = np.random.default_rng(3), data.Augment(0.5, 0.2, 0.1)
+    got = data.augment_sample(image + 100, pose_2d, pose_3d, vis, aug, np.random.default_rng(3))
+    flipped, scale, gains = rng.random() < 0.5, rng.uniform(0.9, 1.1), rng.uniform(0.8, 1.2, 3)
+    assert got[4] == flipped
+    np.testing.assert_allclose(got[1][0, 1], 109.5 + scale * (110.0 - 109.5), atol=1e-4)
+    np.testing.assert_array_equal(got[0][110, 110], np.clip(np.float32(100) * gains.astype(np.float32), 0, 255
+                                                            ).astype(np.uint8))
+
+
 def test_roll_turns_the_image_with_the_labels():
     image = np.zeros((220, 220, 3), np.uint8)
     pose_3d = np.zeros((14, 3), np.float32)
