@@ -163,12 +163,17 @@ def export_run(cfg: dict, root: Path, out: Path, run_name: str, refine: bool = T
 
 
 def repo_commit() -> str:
-    """The checked-out commit (short), with ``+changes`` when tracked files differ from it: what a step ran."""
+    """The checked-out commit (short), with ``+changes`` when tracked files differ from it: what a step ran.
+
+    models/default is left out of the comparison: it is ``extend``'s input, named in the card by its
+    version, and rounds run back to back replace it before it is committed.
+    """
     def git(*args: str) -> str:
         return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, check=True).stdout.strip()
 
     try:
-        sha, dirty = git("rev-parse", "--short=12", "HEAD"), git("status", "--porcelain", "--untracked-files=no")
+        sha = git("rev-parse", "--short=12", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no", "--", ".", f":!{MODEL_DIR.relative_to(REPO)}")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return sha + ("+changes" if dirty else "")
