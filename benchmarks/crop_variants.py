@@ -9,9 +9,11 @@ extent, 220 px, as ``services.train eval`` does), then warped about the
 crop's centre: zoomed by a scale s (s < 1 shrinks the person, black beyond
 the crop) and/or shifted by (dx, dy) px. The model's 2D pose of a variant is
 mapped back through the inverse warp, so every error is in px of the 1.4
-box's 220 frame and the rows compare. Two tables:
+box's 220 frame and the rows compare. Three tables:
 - crop size: one variant per crop, as if the box were 1.4 / s times the
   joints' extent (what a user's looser or tighter crop costs);
+- crop position: one variant per crop, the person moved off the crop's
+  centre (what a detector's off-centre box costs);
 - test-time augmentation: the 2D poses of several variants averaged.
 2D error over the 13 joints, per group as in the paper's Table 4. Only the
 hybrid head: its hypotheses share one 2D pose, so averaging them is sound.
@@ -39,6 +41,12 @@ from shared.sources import load_pool, read_id_list  # noqa: E402
 CROP_SIZES = ((1.0, 0, 0), (0.7, 0, 0), (0.8, 0, 0), (0.9, 0, 0), (1.1, 0, 0), (1.25, 0, 0))
 ZOOMS = ((1.0, 0, 0), (0.9, 0, 0), (1.1, 0, 0))
 SHIFTS = ((1.0, 0, 0), (1.0, 8, 0), (1.0, -8, 0), (1.0, 0, 8), (1.0, 0, -8))
+#: The person off the crop's centre by this many px of the 220 frame, each way.
+OFF_CENTRE_PX = 16
+CROP_POSITIONS = {"centred": ((1.0, 0, 0),), f"{OFF_CENTRE_PX} px right": ((1.0, OFF_CENTRE_PX, 0),),
+                  f"{OFF_CENTRE_PX} px left": ((1.0, -OFF_CENTRE_PX, 0),),
+                  f"{OFF_CENTRE_PX} px down": ((1.0, 0, OFF_CENTRE_PX),),
+                  f"{OFF_CENTRE_PX} px up": ((1.0, 0, -OFF_CENTRE_PX),)}
 AUGMENTATIONS = {"as given": ZOOMS[:1], "zoom 0.9 / 1 / 1.1": ZOOMS, "shift 8 px, five positions": SHIFTS,
                  "zoom and shift, seven": ZOOMS + SHIFTS[1:]}
 
@@ -85,6 +93,7 @@ def main() -> None:
     crop_sizes = {f"box {BOX_SCALE / s:.2f} x extent (s = {s})": ((s, dx, dy),) for s, dx, dy in CROP_SIZES}
     tables: dict[str, dict] = {}
     for title, rows in (("crop size: one variant per crop", crop_sizes),
+                        ("crop position: the person off the crop's centre", CROP_POSITIONS),
                         ("test-time augmentation: variants averaged", AUGMENTATIONS)):
         tables[title] = {name: evaluate_pool(VariantPredictor(base, variants), pool, ids)
                          for name, variants in rows.items()}
