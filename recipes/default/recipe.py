@@ -53,7 +53,9 @@ from shared.modelcard import CARD_NAME, WEIGHTS_NAME
 REPO = Path(__file__).resolve().parents[2]
 HERE = Path(__file__).resolve().parent
 CONFIG = HERE / "config.json"
-MODEL_DIR = REPO / "models" / "default"
+#: The shipped model's folder, relative to the repo (``repo_commit`` leaves it out) and absolute.
+MODEL_PATH = Path("models") / "default"
+MODEL_DIR = REPO / MODEL_PATH
 
 
 def run(cmd: list[str]) -> None:
@@ -173,7 +175,7 @@ def repo_commit() -> str:
 
     try:
         sha = git("rev-parse", "--short=12", "HEAD")
-        dirty = git("status", "--porcelain", "--untracked-files=no", "--", ".", f":!{MODEL_DIR.relative_to(REPO)}")
+        dirty = git("status", "--porcelain", "--untracked-files=no", "--", ".", f":!{MODEL_PATH}")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return sha + ("+changes" if dirty else "")

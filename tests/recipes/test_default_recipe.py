@@ -203,3 +203,22 @@ def test_extend_trains_the_shipped_model_further_and_ships_it_only_when_better(t
     else:
         assert reproduce == card["training"]["reproduce"]
     assert "extend" in recipe.EXTRA_STEPS and "extend" not in recipe.STEPS
+
+
+def test_repo_commit_marks_changed_code_but_not_a_replaced_model(tmp_path, monkeypatch):
+    def git(*args):
+        return subprocess.run(["git", *args], cwd=tmp_path, capture_output=True, text=True, check=True).stdout
+
+    git("init", "-q")
+    (tmp_path / recipe.MODEL_PATH).mkdir(parents=True)
+    (tmp_path / recipe.MODEL_PATH / "model.json").write_text("{}")
+    (tmp_path / "code.py").write_text("x = 1\n")
+    git("add", "-A")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "start")
+    sha = git("rev-parse", "--short=12", "HEAD").strip()
+    monkeypatch.setattr(recipe, "REPO", tmp_path)
+    assert recipe.repo_commit() == sha
+    (tmp_path / recipe.MODEL_PATH / "model.json").write_text('{"version": "new"}')  # an extend round shipped
+    assert recipe.repo_commit() == sha
+    (tmp_path / "code.py").write_text("x = 2\n")
+    assert recipe.repo_commit() == sha + "+changes"
