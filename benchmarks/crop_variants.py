@@ -43,10 +43,9 @@ ZOOMS = ((1.0, 0, 0), (0.9, 0, 0), (1.1, 0, 0))
 SHIFTS = ((1.0, 0, 0), (1.0, 8, 0), (1.0, -8, 0), (1.0, 0, 8), (1.0, 0, -8))
 #: The person off the crop's centre by this many px of the 220 frame, each way.
 OFF_CENTRE_PX = 16
-CROP_POSITIONS = {"centred": ((1.0, 0, 0),), f"{OFF_CENTRE_PX} px right": ((1.0, OFF_CENTRE_PX, 0),),
-                  f"{OFF_CENTRE_PX} px left": ((1.0, -OFF_CENTRE_PX, 0),),
-                  f"{OFF_CENTRE_PX} px down": ((1.0, 0, OFF_CENTRE_PX),),
-                  f"{OFF_CENTRE_PX} px up": ((1.0, 0, -OFF_CENTRE_PX),)}
+CROP_POSITIONS = {"centred": ((1.0, 0, 0),),
+                  **{f"{OFF_CENTRE_PX} px {way}": ((1.0, OFF_CENTRE_PX * du, OFF_CENTRE_PX * dv),)
+                     for way, du, dv in (("right", 1, 0), ("left", -1, 0), ("down", 0, 1), ("up", 0, -1))}}
 AUGMENTATIONS = {"as given": ZOOMS[:1], "zoom 0.9 / 1 / 1.1": ZOOMS, "shift 8 px, five positions": SHIFTS,
                  "zoom and shift, seven": ZOOMS + SHIFTS[1:]}
 

@@ -281,7 +281,7 @@ def extend(cfg: dict, root: Path) -> dict:
     synth(cfg, root, base / "shards", {**images, "seed": images["seed"] + rounds})
     lift(cfg, root, base, classes=weights)
     tune = {k: v for k, v in cfg["finetune"].items() if k != "synthetic_shards"}
-    fit(cfg, root, base / "finetune",  # a new fit seed too: new augmentation draws for the same pool photos
+    fit(cfg, root, base / "finetune",
         {**tune, **more, "seed": more["seed"] + rounds, "init_from": weights,
          "shards": [base / "lifted", base / "shards"]})
     if not (base / "eval.json").exists():

@@ -277,9 +277,9 @@ def augment_sample(image: np.ndarray, pose_2d: np.ndarray, pose_3d: np.ndarray, 
     if aug.scale_jitter > 0 or aug.shift_jitter > 0:
         # Each draw only when asked for: runs without a shift keep their random streams.
         scale = float(rng.uniform(1 - aug.scale_jitter, 1 + aug.scale_jitter)) if aug.scale_jitter > 0 else 1.0
-        shift = (rng.uniform(-aug.shift_jitter, aug.shift_jitter, 2) * image.shape[1::-1]
-                 if aug.shift_jitter > 0 else (0.0, 0.0))
-        image, pose_2d = zoom_sample(image, pose_2d, scale, (float(shift[0]), float(shift[1])))
+        dx, dy = (rng.uniform(-aug.shift_jitter, aug.shift_jitter, 2) * image.shape[1::-1]
+                  if aug.shift_jitter > 0 else (0.0, 0.0))
+        image, pose_2d = zoom_sample(image, pose_2d, scale, (float(dx), float(dy)))
     if aug.colour_jitter > 0:
         image = jitter_colour(image, rng.uniform(1 - aug.colour_jitter, 1 + aug.colour_jitter, 3))
     return image, pose_2d, pose_3d, visible, flipped
