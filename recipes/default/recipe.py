@@ -1,6 +1,7 @@
 """The default model's recipe: synthesise, fit, evaluate on held-out real photos, export.
 
-    python -m recipes.default.recipe [synth|fit|lift|finetune|eval|export|regressor|all|sweep|extend] [--root DIR]
+    python -m recipes.default.recipe [synth|fit|lift|finetune|eval|export|regressor|all|sweep|extend|park]
+        [--root DIR]
 
 Steps:
 - ``synth``: the synthetic training set (paper section 3), shards in ROOT/shards.
@@ -24,6 +25,9 @@ Steps:
 - ``extend`` (not part of ``all``): the shipped model trained further from
   its weights.pt (config ``extend``), shipped when it beats the shipped card
   on the held-out photos (``extend``).
+- ``park`` (not part of ``all``): an unfinished ``extend`` round kept in the
+  repository, in recipes/default/carry/, for ``extend`` in the next checkout
+  to continue (``park``).
 
 Every step is resumable: ``synth`` and ``lift`` keep complete shards and
 write the missing ones, ``fit`` and ``finetune`` continue from their last
@@ -44,11 +48,13 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 from shared.modelcard import CARD_NAME, WEIGHTS_NAME
+from shared.shards import list_shards, sha256_file
 
 REPO = Path(__file__).resolve().parents[2]
 HERE = Path(__file__).resolve().parent
@@ -56,11 +62,19 @@ CONFIG = HERE / "config.json"
 #: The shipped model's folder, relative to the repo (``repo_commit`` leaves it out) and absolute.
 MODEL_PATH = Path("models") / "default"
 MODEL_DIR = REPO / MODEL_PATH
+#: Unfinished ``extend`` rounds kept for the next checkout (``park``): ROOT, under var/, does not travel.
+CARRY_DIR = HERE / "carry"
+#: The files of a run directory that ``park`` keeps (the checkpoint, its log and its classes).
+RUN_FILES = ("checkpoint.pt", "metrics.jsonl", "classes.npz")
 
 
 def run(cmd: list[str]) -> None:
+    """Run one step's command; when it fails, the recipe ends with its exit status (the command said why;
+    a fit stopped by SIGTERM continues when the step runs again)."""
     print("+", shlex.join(cmd), flush=True)
-    subprocess.run(cmd, cwd=REPO, check=True)
+    code = subprocess.run(cmd, cwd=REPO).returncode
+    if code:
+        raise SystemExit(code)
 
 
 def with_data(specs: list[str], data: Path) -> list[str]:
@@ -280,13 +294,18 @@ def extend(cfg: dict, root: Path) -> dict:
     images = more.pop("synthesis")
     synth(cfg, root, base / "shards", {**images, "seed": images["seed"] + rounds})
     lift(cfg, root, base, classes=weights)
+    carried = CARRY_DIR / base.name
+    if carried.is_dir() and not (base / "finetune" / RUN_FILES[0]).exists():
+        unpark(carried, base)
     tune = {k: v for k, v in cfg["finetune"].items() if k != "synthetic_shards"}
     fit(cfg, root, base / "finetune",
-        {**tune, **more, "seed": more["seed"] + rounds, "init_from": weights,
-         "shards": [base / "lifted", base / "shards"]})
+        {**tune, **more, "seed": more["seed"] + rounds, "init_from": weights, "shards": extend_data(base)})
     if not (base / "eval.json").exists():
         export(cfg, base / "finetune", base / "model", card["id"], weights=True)
         eval_real(cfg, base / "model", base / "eval.json", "--baseline")  # the mean pose: from weights.pt
+    if carried.is_dir():  # the round is done: what was carried goes, to be committed with the outcome
+        shutil.rmtree(carried)
+        print(f"extend: the round is done; removed {carried}")
     before = card["metrics"][key]["pose_2d_px"]["top1"]["all"]
     after = json.loads((base / "eval.json").read_text())["results"][key]["pose_2d_px"]["top1"]["all"]
     shipped = after < before
@@ -299,9 +318,73 @@ def extend(cfg: dict, root: Path) -> dict:
     return {"from": before, "to": after, "shipped": shipped}
 
 
+def extend_data(base: Path) -> list[Path]:
+    """The shard folders an ``extend`` round in BASE trains on: the lifted pool photos, its synthetic set."""
+    return [base / "lifted", base / "shards"]
+
+
+def shard_hashes(folders: list[Path]) -> dict[str, list[str]]:
+    """{folder name: the sha256 of each of its shards, in order}."""
+    return {f.name: [sha256_file(s) for s in list_shards(f)] for f in folders}
+
+
+def park(cfg: dict, root: Path) -> Path:
+    """The shipped model's unfinished ``extend`` round kept in the repository, for ``extend`` elsewhere.
+
+    A round may need more time than one session has, and ROOT does not travel with a checkout: this
+    copies its run's last checkpoint (at the step it is on: SIGTERM to the round's ``fit`` writes one and
+    stops it), the log up to that step and the classes to CARRY_DIR/extend-VERSION/, with ``carry.json``
+    (the step, and the sha256 of every shard the run trains on). ``extend`` in a checkout holding it makes
+    the same data again (synthesis and lift are deterministic), puts the run back and continues it; when
+    the round is done it removes the folder. About 45 MB for the default model (weights and AdamW state).
+    Returns the folder; DataSourceError when the round has no checkpoint.
+    """
+    from services.train.fit import load_checkpoint, save_atomic
+
+    base = root / f"extend-{json.loads((MODEL_DIR / CARD_NAME).read_text())['version']}"
+    run_dir, out = base / "finetune", CARRY_DIR / base.name
+    ckpt = load_checkpoint(run_dir)  # one read: a fit still running may replace the file meanwhile
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    save_atomic(ckpt, tmp / RUN_FILES[0])
+    log = [line for line in (run_dir / RUN_FILES[1]).read_text().splitlines(keepends=True)  # whole lines only
+           if line.endswith("\n") and json.loads(line)["step"] <= ckpt["step"]]
+    (tmp / RUN_FILES[1]).write_text("".join(log))
+    shutil.copyfile(run_dir / RUN_FILES[2], tmp / RUN_FILES[2])
+    carry = {"step": ckpt["step"], "max_steps": ckpt["settings"]["max_steps"], "commit": repo_commit(),
+             "shards": shard_hashes(extend_data(base))}
+    (tmp / "carry.json").write_text(json.dumps(carry, indent=1) + "\n")
+    shutil.rmtree(out, ignore_errors=True)
+    tmp.rename(out)
+    print(f"park: step {ckpt['step']} of {carry['max_steps']} kept in {out}; commit it, and "
+          "`extend` in the next checkout continues from there")
+    return out
+
+
+def unpark(carried: Path, base: Path) -> None:
+    """Put a ``park``ed round back as BASE/finetune, its paths made BASE's; the data made again are
+    checked against the ones it trained on (a difference, from another machine's image codecs say, is
+    reported: the run goes on with them, the same images but for rounding)."""
+    from services.train.fit import load_checkpoint, save_atomic
+
+    carry = json.loads((carried / "carry.json").read_text())
+    data = extend_data(base)
+    changed = [name for name, hashes in shard_hashes(data).items() if hashes != carry["shards"].get(name)]
+    ckpt = load_checkpoint(carried / RUN_FILES[0])
+    run_dir = base / "finetune"
+    ckpt["settings"] = {**ckpt["settings"], "run_dir": str(run_dir), "shards": [str(d) for d in data]}
+    run_dir.mkdir(parents=True, exist_ok=True)
+    for name in RUN_FILES[1:]:
+        shutil.copyfile(carried / name, run_dir / name)
+    save_atomic(ckpt, run_dir / RUN_FILES[0])  # last: its presence marks the run as put back
+    print(f"extend: continuing the round from step {carry['step']} (carried in {carried})"
+          + (f"; note: the shards of {changed} differ from the ones it trained on" if changed else ""))
+
+
 STEPS = ("synth", "fit", "lift", "finetune", "eval", "export", "regressor")
 #: Steps that ``all`` leaves out.
-EXTRA_STEPS = ("sweep", "extend")
+EXTRA_STEPS = ("sweep", "extend", "park")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -316,7 +399,7 @@ def main(argv: list[str] | None = None) -> None:
             export_run(cfg, root, MODEL_DIR, cfg["ship"], weights=True)
         else:
             {"synth": synth, "fit": fit, "lift": lift, "finetune": finetune, "eval": evaluate,
-             "regressor": regressor, "sweep": sweep, "extend": extend}[step](cfg, root)
+             "regressor": regressor, "sweep": sweep, "extend": extend, "park": park}[step](cfg, root)
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
+import signal
 import sys
 import types
 import typing
@@ -102,6 +103,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
+#: The exit status of a fit stopped by SIGTERM (after its checkpoint), as a process ended by it reads.
+STOPPED_EXIT = 128 + signal.SIGTERM
+
+
 def _run(name: str, args: dict, command: str) -> int:
     if name == "fit":
         from services.train.fit import fit, resume_settings
@@ -113,6 +118,10 @@ def _run(name: str, args: dict, command: str) -> int:
             settings = Settings(**args)
         result = fit(settings, resume=resume, command=command)
         print(json.dumps(result.to_dict(), default=str))
+        if result.stopped:
+            print(f"stopped by SIGTERM at step {result.step} of {settings.max_steps}, checkpoint written; "
+                  f"continue with: python -m services.train fit --resume --run-dir {settings.run_dir}", file=sys.stderr)
+            return STOPPED_EXIT
         return 0
     if name == "eval":
         from services.train.evaluate import run_eval

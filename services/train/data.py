@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import signal
 import zlib
 from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
@@ -485,6 +486,13 @@ class ShardStream(IterableDataset):
         return item
 
 
+def leave_sigterm(_worker_id: int) -> None:
+    """A data worker ignores SIGTERM: it is the training process's to act on (``fit`` checkpoints, then
+    stops), and a kill of the whole process group would otherwise end the workers, and the run with them,
+    first. The workers still end with the loader or their parent."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
 def make_loader(stream: ShardStream, batch_size: int, num_workers: int, drop_last: bool,
                 generator: torch.Generator | None = None) -> DataLoader:
     """A DataLoader over a stream (in-order workers, which the resume skip relies on).
@@ -493,5 +501,5 @@ def make_loader(stream: ShardStream, batch_size: int, num_workers: int, drop_las
     from the global torch RNG (which a resumed run restores).
     """
     return DataLoader(stream, batch_size=batch_size, num_workers=num_workers, drop_last=drop_last,
-                      persistent_workers=False, pin_memory=torch.cuda.is_available(),
+                      persistent_workers=False, pin_memory=torch.cuda.is_available(), worker_init_fn=leave_sigterm,
                       generator=generator if generator is not None else torch.Generator().manual_seed(0))

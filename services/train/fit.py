@@ -9,7 +9,9 @@
    resuming does not change the schedule);
 3. logs to ``metrics.jsonl`` every ``log_every`` steps and validates every
    ``eval_every`` steps (and at the end) on the validation split;
-4. writes ``checkpoint.pt`` every ``checkpoint_every`` steps and at the end.
+4. writes ``checkpoint.pt`` every ``checkpoint_every`` steps and at the end;
+   on SIGTERM it finishes the step, writes it and stops (``FitResult.stopped``;
+   a second SIGTERM ends the process at once).
 
 Resume (``resume=True``) restores the model, optimiser, scheduler, step,
 epoch, the position in the epoch (the batches already seen are skipped
@@ -32,8 +34,11 @@ import math
 import os
 import random
 import shlex
+import signal
 import sys
+import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -73,10 +78,35 @@ class FitResult:
     num_classes: int
     last_log: dict
     val: dict
+    stopped: bool = False  # by SIGTERM, before max_steps: the checkpoint is at ``step``
 
     def to_dict(self) -> dict:
         return {"run_dir": str(self.run_dir), "checkpoint": str(self.checkpoint), "start_step": self.start_step,
-                "step": self.step, "num_classes": self.num_classes, "last_log": self.last_log, "val": self.val}
+                "step": self.step, "num_classes": self.num_classes, "last_log": self.last_log, "val": self.val,
+                "stopped": self.stopped}
+
+
+@contextmanager
+def stop_requests(signum: int = signal.SIGTERM):
+    """A list that receives ``signum`` when it arrives, in place of its default action (ending the process).
+
+    The first one only asks (the caller checks the list between steps); a second one acts as it would
+    without this. Off the main thread, where Python cannot catch signals, the list stays empty.
+    """
+    got: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield got
+        return
+
+    def ask(num: int, _frame) -> None:
+        got.append(num)
+        signal.signal(num, signal.SIG_DFL)
+
+    previous = signal.signal(signum, ask)
+    try:
+        yield got
+    finally:
+        signal.signal(signum, previous)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -474,50 +504,52 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
             log({"step": step, "val": val})
 
     net.train()
-    bar = tqdm(total=settings.max_steps, initial=step, desc="fit", unit="step", disable=not is_main,
-               dynamic_ncols=True)
-    window_start, window_images = time.perf_counter(), 0
-    while step < settings.max_steps:
-        train_stream.set_epoch(epoch, batch_in_epoch, settings.batch_size)
-        loader = make_loader(train_stream, settings.batch_size, settings.num_workers, drop_last=True,
-                             generator=torch.Generator().manual_seed(settings.seed * 1000003 + epoch))
-        batches_this_pass = 0
-        for batch in loader:
-            loss, extra = batch_loss(model, settings.head, batch, device, settings.pose_2d_weight,
-                                     autocast=autocast)
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            optimiser.step()
-            scheduler.step()
-            step += 1
-            batch_in_epoch += 1
-            batches_this_pass += 1
-            window_images += len(batch["image"])
-            bar.update(1)
-            bar.set_postfix(loss=f"{loss.item():.4f}", epoch=epoch)
-            if step % settings.log_every == 0 or step == settings.max_steps:
-                now = time.perf_counter()
-                last_log = {"step": step, "epoch": epoch, "loss": loss.item(), **extra,
-                            "lr": scheduler.get_last_lr()[0], "precision": "bf16" if autocast else "fp32",
-                            "images_per_s": window_images / max(now - window_start, 1e-9),
-                            "skipped": train_stream.error_counts()}
-                log(last_log)
-                window_start, window_images = now, 0
-            if step % settings.eval_every == 0:
-                run_validation()
-            if step % settings.checkpoint_every == 0:
-                save()
-            if step >= settings.max_steps:
-                break
-        else:
-            if batches_this_pass == 0 and batch_in_epoch == 0:
-                raise DataSourceError(str(settings.shards[0]), "an epoch gave no full training batch "
-                                      f"(batch_size {settings.batch_size}; skipped: {train_stream.error_counts()})")
-            epoch, batch_in_epoch = epoch + 1, 0
+    with stop_requests() as stop:  # SIGTERM: checkpoint after this step and return
+        bar = tqdm(total=settings.max_steps, initial=step, desc="fit", unit="step", disable=not is_main,
+                   dynamic_ncols=True)
+        window_start, window_images = time.perf_counter(), 0
+        while step < settings.max_steps and not stop:
+            train_stream.set_epoch(epoch, batch_in_epoch, settings.batch_size)
+            loader = make_loader(train_stream, settings.batch_size, settings.num_workers, drop_last=True,
+                                 generator=torch.Generator().manual_seed(settings.seed * 1000003 + epoch))
+            batches_this_pass = 0
+            for batch in loader:
+                loss, extra = batch_loss(model, settings.head, batch, device, settings.pose_2d_weight,
+                                         autocast=autocast)
+                optimiser.zero_grad(set_to_none=True)
+                loss.backward()
+                optimiser.step()
+                scheduler.step()
+                step += 1
+                batch_in_epoch += 1
+                batches_this_pass += 1
+                window_images += len(batch["image"])
+                bar.update(1)
+                bar.set_postfix(loss=f"{loss.item():.4f}", epoch=epoch)
+                if step % settings.log_every == 0 or step == settings.max_steps:
+                    now = time.perf_counter()
+                    last_log = {"step": step, "epoch": epoch, "loss": loss.item(), **extra,
+                                "lr": scheduler.get_last_lr()[0], "precision": "bf16" if autocast else "fp32",
+                                "images_per_s": window_images / max(now - window_start, 1e-9),
+                                "skipped": train_stream.error_counts()}
+                    log(last_log)
+                    window_start, window_images = now, 0
+                if step % settings.eval_every == 0:
+                    run_validation()
+                if step % settings.checkpoint_every == 0:
+                    save()
+                if step >= settings.max_steps or stop:
+                    break
+            else:
+                if batches_this_pass == 0 and batch_in_epoch == 0:
+                    raise DataSourceError(str(settings.shards[0]), "an epoch gave no full training batch "
+                                          f"(batch_size {settings.batch_size}; skipped: {train_stream.error_counts()})")
+                epoch, batch_in_epoch = epoch + 1, 0
     bar.close()
-    if step > start_step or not val:
+    stopped = bool(stop) and step < settings.max_steps
+    if not stopped and (step > start_step or not val):
         run_validation()
     save()
     if world > 1:
         torch.distributed.barrier()
-    return FitResult(run_dir, ckpt_path, start_step, step, num_classes, last_log, val)
+    return FitResult(run_dir, ckpt_path, start_step, step, num_classes, last_log, val, stopped)

@@ -1,12 +1,18 @@
 """The default recipe builds CLI commands that the real parsers accept, in the documented order."""
 
 import json
+import shutil
+import signal
 import subprocess
 
 import pytest
+import torch
 
 from recipes.default import recipe
-from services.train.__main__ import build_parser
+from services.train import fit as fit_module
+from services.train.__main__ import build_parser, main as train_main
+from services.train.fit import fit, load_checkpoint
+from tests.services.train.conftest import toy_settings
 
 
 @pytest.fixture
@@ -158,6 +164,7 @@ def test_extend_trains_the_shipped_model_further_and_ships_it_only_when_better(t
                                        *["python -m recipes.default.recipe extend  # from version x"] * rounds]}}
     (model_dir / "model.json").write_text(json.dumps(card))
     monkeypatch.setattr(recipe, "MODEL_DIR", model_dir)
+    monkeypatch.setattr(recipe, "CARRY_DIR", tmp_path / "carry")  # none: the round starts afresh
     ran = []
 
     def run(cmd):  # parse every command as its CLI would; an export writes its card, an eval its results
@@ -222,3 +229,89 @@ def test_repo_commit_marks_changed_code_but_not_a_replaced_model(tmp_path, monke
     assert recipe.repo_commit() == sha
     (tmp_path / "code.py").write_text("x = 2\n")
     assert recipe.repo_commit() == sha + "+changes"
+
+
+def test_a_parked_round_continues_in_another_checkout_to_the_uninterrupted_runs_weights(tmp_path, monkeypatch,
+                                                                                         toy_shards):
+    cfg = json.loads(recipe.CONFIG.read_text())
+    model_dir = tmp_path / "models" / "default"
+    model_dir.mkdir(parents=True)
+    card = {"id": "m", "version": "abc123", "training": {"reproduce": []},
+            "metrics": {"lsp:lspet/onnx:m": {"pose_2d_px": {"top1": {"all": 31.0}}}}}
+    (model_dir / "model.json").write_text(json.dumps(card))
+    monkeypatch.setattr(recipe, "MODEL_DIR", model_dir)
+    monkeypatch.setattr(recipe, "CARRY_DIR", tmp_path / "repo" / "carry")
+
+    def round_dir(root):  # a round's data as its synth and lift steps leave them
+        base = root / "extend-abc123"
+        for folder in recipe.extend_data(base):
+            shutil.copytree(toy_shards, folder, dirs_exist_ok=True)
+        return base
+
+    def settings(base):
+        return toy_settings(base, base / "finetune", max_steps=6).model_copy(
+            update={"shards": recipe.extend_data(base)})
+
+    whole = fit(settings(round_dir(tmp_path / "whole")))
+    # Session 1: SIGTERM during step 3 (as `kill` would send it): the run writes its checkpoint and stops.
+    calls, batch_loss = [], fit_module.batch_loss
+
+    def terminated_at_step_3(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            signal.raise_signal(signal.SIGTERM)
+        return batch_loss(*args, **kwargs)
+
+    monkeypatch.setattr(fit_module, "batch_loss", terminated_at_step_3)
+    cut = fit(settings(round_dir(tmp_path / "a")))
+    monkeypatch.setattr(fit_module, "batch_loss", batch_loss)
+    assert cut.stopped and cut.step == load_checkpoint(cut.checkpoint)["step"] == 3
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # given back
+
+    carried = recipe.park(cfg, tmp_path / "a")
+    assert carried == recipe.CARRY_DIR / "extend-abc123"
+    assert sorted(p.name for p in carried.iterdir()) == sorted([*recipe.RUN_FILES, "carry.json"])
+    assert json.loads((carried / "carry.json").read_text())["step"] == 3
+    shutil.rmtree(tmp_path / "a")  # the checkout is gone; the carried folder was committed
+
+    # Session 2, another checkout: extend makes the data again and continues the run to its end.
+    ran = []
+
+    def run(cmd):
+        name = cmd[2] if cmd[2] == "services.synth.local" else cmd[3]
+        ran.append(name)
+        if name in ("services.synth.local", "lift"):
+            round_dir(tmp_path / "b")
+        elif name == "fit":
+            assert train_main(cmd[3:]) == 0
+        elif name == "export":
+            out = build_parser().parse_args(cmd[3:]).out
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "model.json").write_text(json.dumps(card))
+        elif name == "eval":
+            out = build_parser().parse_args(cmd[3:]).out
+            out.write_text(json.dumps({"results": {"lsp:lspet/onnx:m": {"pose_2d_px": {"top1": {"all": 32.0}}}}}))
+
+    monkeypatch.setattr(recipe, "run", run)
+    assert recipe.extend(cfg, tmp_path / "b")["shipped"] is False
+    assert ran == ["services.synth.local", "lift", "fit", "export", "eval"]
+    run_dir = tmp_path / "b" / "extend-abc123" / "finetune"
+    resumed = load_checkpoint(run_dir)
+    assert resumed["step"] == 6
+    assert resumed["settings"]["shards"] == [str(d) for d in recipe.extend_data(run_dir.parent)]  # b's, not a's
+    steps = [json.loads(line)["step"] for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert steps == sorted(steps) and steps[0] == 2  # session 1's log, then session 2's
+    for name, value in load_checkpoint(whole.checkpoint)["model"].items():
+        torch.testing.assert_close(resumed["model"][name], value, rtol=1e-5, atol=1e-6, msg=name)
+    assert not carried.exists()  # the round is done: the carried folder goes
+
+
+def test_park_without_a_checkpoint_is_a_clear_error(tmp_path, monkeypatch):
+    from shared.errors import DataSourceError
+
+    (tmp_path / "model.json").write_text(json.dumps({"version": "abc123"}))
+    monkeypatch.setattr(recipe, "MODEL_DIR", tmp_path)
+    monkeypatch.setattr(recipe, "CARRY_DIR", tmp_path / "carry")
+    with pytest.raises(DataSourceError, match="no checkpoint"):
+        recipe.park({}, tmp_path / "root")
+    assert not (tmp_path / "carry").exists()

@@ -62,3 +62,33 @@ def test_eval_takes_the_baseline_from_shards_it_does_not_evaluate_on(toy_shards,
                  "--lsp", str(REPO / "data" / "sample" / "lspet-sample"), "--out", str(out)]) == 0
     assert "mean-pose" in capsys.readouterr().out
     assert list(json.loads(out.read_text())["results"]) == ["lsp:lspet-sample/mean-pose"]
+
+
+def test_sigterm_to_the_process_group_checkpoints_the_step_and_the_run_resumes(toy_shards, tmp_path):
+    import os
+    import signal
+    import time
+
+    from services.train.__main__ import STOPPED_EXIT
+    from services.train.fit import load_checkpoint
+
+    run = tmp_path / "run"
+    fast = [a if a != "0" else "1" for a in FAST]  # one data worker: the group's signal reaches it too
+    proc = subprocess.Popen([sys.executable, "-m", "services.train", "fit", "--shards", str(toy_shards),
+                             "--run-dir", str(run), "--max-steps", "100000", "--checkpoint-every", "100000", *fast],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    log, deadline = run / "metrics.jsonl", time.monotonic() + 120
+    while not (log.exists() and len(log.read_text().splitlines()) >= 3) and time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGTERM)  # as `kill -TERM -PGID` or a container stop sends it
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == STOPPED_EXIT == 143, err
+    result = json.loads(out.strip().splitlines()[-1])
+    assert result["stopped"] and 3 <= result["step"] < 100000
+    assert load_checkpoint(run)["step"] == result["step"]  # the step it was on, not the last multiple of 100000
+    assert f"stopped by SIGTERM at step {result['step']}" in err and "--resume" in err
+
+    assert main(["fit", "--run-dir", str(run), "--resume", "--max-steps", str(result["step"] + 2)]) == 0
+    assert load_checkpoint(run)["step"] == result["step"] + 2
