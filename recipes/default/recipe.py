@@ -339,7 +339,7 @@ def park(cfg: dict, root: Path) -> Path:
     the round is done it removes the folder. About 45 MB for the default model (weights and AdamW state).
     Returns the folder; DataSourceError when the round has no checkpoint.
     """
-    from services.train.fit import load_checkpoint, save_atomic
+    from services.train.fit import load_checkpoint, log_until, save_atomic
 
     base = root / f"extend-{json.loads((MODEL_DIR / CARD_NAME).read_text())['version']}"
     run_dir, out = base / "finetune", CARRY_DIR / base.name
@@ -348,9 +348,7 @@ def park(cfg: dict, root: Path) -> Path:
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     save_atomic(ckpt, tmp / RUN_FILES[0])
-    log = [line for line in (run_dir / RUN_FILES[1]).read_text().splitlines(keepends=True)  # whole lines only
-           if line.endswith("\n") and json.loads(line)["step"] <= ckpt["step"]]
-    (tmp / RUN_FILES[1]).write_text("".join(log))
+    (tmp / RUN_FILES[1]).write_text(log_until(run_dir / RUN_FILES[1], ckpt["step"]))
     shutil.copyfile(run_dir / RUN_FILES[2], tmp / RUN_FILES[2])
     carry = {"step": ckpt["step"], "max_steps": ckpt["settings"]["max_steps"], "commit": repo_commit(),
              "shards": shard_hashes(extend_data(base))}

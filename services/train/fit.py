@@ -233,6 +233,13 @@ def weights_only(ckpt: dict) -> dict:
     return {k: v for k, v in ckpt.items() if k not in RESUME_STATE}
 
 
+def log_until(path: Path, step: int) -> str:
+    """The whole records of a run's log (``metrics.jsonl``) up to ``step``: a run killed after its last
+    checkpoint has logged steps its resumption logs again, and may have left a cut last line."""
+    return "".join(line for line in path.read_text().splitlines(keepends=True)
+                   if line.endswith("\n") and json.loads(line)["step"] <= step)
+
+
 def save_atomic(obj: dict, path: Path) -> None:
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
     torch.save(obj, tmp)
@@ -474,6 +481,10 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
     init_from = ckpt.get("init_from") if ckpt is not None else (
         {"path": str(settings.init_from), "step": init["step"], "commands": init["commands"]} if init else None)
     log_path = run_dir / METRICS_NAME
+    if is_main and resume and log_path.exists():  # what a killed run logged after its checkpoint is redone
+        tmp = log_path.with_name(f"{log_path.name}.tmp-{os.getpid()}")
+        tmp.write_text(log_until(log_path, step))
+        os.replace(tmp, log_path)
     last_log: dict = {}
     val: dict = ckpt.get("val", {}) if ckpt is not None else {}
 

@@ -34,10 +34,13 @@ def test_resume_continues_from_the_same_step_with_the_same_state(toy_shards, tmp
     assert (cut.start_step, cut.step) == (0, 3)
     assert load_checkpoint(tmp_path / "b")["step"] == 3
 
+    with open(tmp_path / "b" / "metrics.jsonl", "a") as f:  # as if killed after logging past the checkpoint
+        f.write(json.dumps({"step": 4, "loss": 9.0}) + '\n{"step": 5, "lo')
     resumed = fit(resume_settings(tmp_path / "b", {"max_steps": 6}), resume=True)
     assert (resumed.start_step, resumed.step) == (3, 6)
-    logged = [r["step"] for r in _logged(tmp_path / "b") if "loss" in r and "val" not in r]
-    assert logged == [2, 3, 4, 6]  # log_every=2, plus the last step of the cut run
+    logged = [(r["step"], r["loss"]) for r in _logged(tmp_path / "b") if "loss" in r and "val" not in r]
+    assert [step for step, _ in logged] == [2, 3, 4, 6]  # log_every=2, plus the last step of the cut run
+    assert 9.0 not in [loss for _, loss in logged]  # the killed run's record of step 4 is redone, not kept
     # Same optimiser state, RNG and data position: the weights equal the uninterrupted run's.
     a, b = load_checkpoint(tmp_path / "a")["model"], load_checkpoint(tmp_path / "b")["model"]
     for name in a:
