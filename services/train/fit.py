@@ -51,7 +51,7 @@ from shared.camera import CROP_SIZE, roll_view
 from shared.clustering import PoseClasses
 from shared.errors import DataSourceError, InvalidInputError
 from shared.modelcard import MAX_TOP_K
-from shared.shards import sha256_file
+from shared.shards import sha256_file, write_text_atomic
 from services.train.classes import fit_pose_classes, save_classes
 from services.train.config import POSE_2D_WEIGHT, Settings
 from services.train.data import (Augment, LabelSet, ShardStream, draw_rolls, make_loader, read_labels,
@@ -482,9 +482,7 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
         {"path": str(settings.init_from), "step": init["step"], "commands": init["commands"]} if init else None)
     log_path = run_dir / METRICS_NAME
     if is_main and resume and log_path.exists():  # what a killed run logged after its checkpoint is redone
-        tmp = log_path.with_name(f"{log_path.name}.tmp-{os.getpid()}")
-        tmp.write_text(log_until(log_path, step))
-        os.replace(tmp, log_path)
+        write_text_atomic(log_path, log_until(log_path, step))
     last_log: dict = {}
     val: dict = ckpt.get("val", {}) if ckpt is not None else {}
 
