@@ -1,14 +1,16 @@
 """Static checks of docker-compose.yml and the Dockerfiles (no Docker engine runs here).
 
 Every service's command names a module that exists, every build context and
-Dockerfile exists and copies paths that exist, env variables are fields of the
-service's Settings, ports agree with the commands, and healthchecks are there.
+Dockerfile exists and copies paths that exist and that .dockerignore lets into
+the build context, env variables are fields of the service's Settings, ports
+agree with the commands, and healthchecks are there.
 """
 
 from __future__ import annotations
 
 import importlib
 import importlib.util
+import os
 import re
 from pathlib import Path
 
@@ -20,6 +22,10 @@ from tests.support import REPO
 COMPOSE = REPO / "docker-compose.yml"
 SETTINGS = {"SYNTH_": "services.synth.config", "INFER_": "services.infer.config", "TRAIN_": "services.train.config"}
 HEALTHCHECKED = ("redis", "synth-api", "infer")
+#: Paths that must never reach a build context (``.dockerignore``): history, the venv, training output,
+#: the torch weights and the carried extend rounds, none of which any image needs.
+KEPT_OUT = (".git/HEAD", ".venv/bin/python", "var/recipes/x", "models/default/weights.pt",
+            "recipes/default/carry/extend-x/checkpoint.pt", "shared/__pycache__/camera.cpython-311.pyc")
 
 
 def load_compose(path: Path = COMPOSE) -> dict:
@@ -102,13 +108,54 @@ def entrypoint_of(dockerfile: Path) -> list[str]:
 
 
 def check_dockerfile(dockerfile: Path, context: Path) -> list[str]:
+    """Every COPY source exists, and every file under it is let into the build context by .dockerignore."""
+    rules = dockerignore_rules(context / ".dockerignore")
     problems = []
     for line in dockerfile.read_text().splitlines():
         if line.startswith("COPY "):
             for src in line.split()[1:-1]:
-                if not (context / src).exists():
+                path = context / src
+                if not path.exists():
                     problems.append(f"{dockerfile.name} copies missing {src}")
+                    continue
+                files = [path] if path.is_file() else [
+                    f for f in path.rglob("*") if f.is_file() and "__pycache__" not in f.parts]
+                problems += [f"{dockerfile.name} copies {f.relative_to(context)}, which .dockerignore leaves out"
+                             for f in files if ignored(f.relative_to(context).as_posix(), rules)]
     return problems
+
+
+def dockerignore_rules(path: Path) -> list[tuple[bool, re.Pattern]]:
+    """The rules of a .dockerignore in order, each (exception, regex of its path pattern); none when absent.
+
+    Docker's syntax: ``#`` comments, ``!`` exceptions, patterns cleaned and taken from the context's root,
+    ``*`` and ``?`` within one path segment, ``**`` over any number of segments (zero too).
+    """
+    if not path.is_file():
+        return []
+    rules = []
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        exception = line.startswith("!")
+        pattern = os.path.normpath(line.removeprefix("!").strip()).lstrip("/")
+        regex = re.escape(pattern).replace(r"\*\*/", "(.*/)?").replace(r"\*\*", ".*")
+        regex = regex.replace(r"\*", "[^/]*").replace(r"\?", "[^/]")
+        rules.append((exception, re.compile(regex + "$")))
+    return rules
+
+
+def ignored(rel: str, rules: list[tuple[bool, re.Pattern]]) -> bool:
+    """Whether Docker leaves the context path ``rel`` (posix, relative) out: the last rule that matches it
+    or one of its parent folders decides."""
+    parts = rel.split("/")
+    paths = ["/".join(parts[:i]) for i in range(1, len(parts) + 1)]
+    left_out = False
+    for exception, regex in rules:
+        if any(regex.match(p) for p in paths):
+            left_out = not exception
+    return left_out
 
 
 def requirements_of(path: Path) -> set[str]:
@@ -135,6 +182,45 @@ def test_infer_image_has_no_torch():
 
 def test_synth_worker_scales():
     assert load_compose()["services"]["synth-worker"]["deploy"]["replicas"] >= 2
+
+
+def test_dockerignore_keeps_out_what_no_image_needs():
+    rules = dockerignore_rules(REPO / ".dockerignore")
+    assert [p for p in KEPT_OUT if not ignored(p, rules)] == []
+
+
+@pytest.mark.parametrize(("rules", "path", "left_out"), [
+    (["*", "!shared/"], "shared/camera.py", False),  # an exception lets a folder's files back in
+    (["*", "!shared/"], "README.md", True),
+    (["*", "!shared/"], ".git/HEAD", True),  # hidden paths match * too
+    (["*", "!models/default/model.onnx"], "models/default/weights.pt", True),
+    (["*", "!models/default/model.onnx"], "models/default/model.onnx", False),
+    (["**/__pycache__"], "__pycache__/a.pyc", True),  # ** spans zero folders
+    (["**/__pycache__"], "shared/x/__pycache__/a.pyc", True),
+    (["/var"], "var/logs/a.log", True),  # a leading / is the context's root
+    (["s?ared"], "shared/a.py", True),
+    (["s*"], "x/shared", False),  # * stays within one segment, from the root
+    (["!shared", "*"], "shared/a.py", True),  # the last matching rule decides
+    (["# a comment", "*.md"], "README.md", True),
+])
+def test_dockerignore_matching_known_answers(tmp_path, rules, path, left_out):
+    (tmp_path / ".dockerignore").write_text("\n".join(rules) + "\n")
+    assert ignored(path, dockerignore_rules(tmp_path / ".dockerignore")) is left_out
+
+
+@pytest.mark.parametrize(("ignore", "problems"), [
+    ("*\n!shared/\n", []),
+    ("*\n", ["Dockerfile copies shared/a.py, which .dockerignore leaves out"]),
+    ("*\n!shared/\nshared/*.py\n", ["Dockerfile copies shared/a.py, which .dockerignore leaves out"]),
+    ("", []),  # no .dockerignore: the whole context goes
+])
+def test_dockerfile_copy_left_out_is_caught(tmp_path, ignore, problems):
+    (tmp_path / "shared").mkdir()
+    (tmp_path / "shared" / "a.py").write_text("")
+    (tmp_path / "Dockerfile").write_text("FROM python:3.11-slim\nCOPY shared/ shared/\n")
+    if ignore:
+        (tmp_path / ".dockerignore").write_text(ignore)
+    assert check_dockerfile(tmp_path / "Dockerfile", tmp_path) == problems
 
 
 @pytest.mark.parametrize("breakage", ["command", "build", "env"])
