@@ -34,7 +34,7 @@ if str(REPO) not in sys.path:  # run as a script: make the repo's packages impor
     sys.path.insert(0, str(REPO))
 
 from services.train.evaluate import OnnxPredictor, Predictor, evaluate_pool, format_table  # noqa: E402
-from shared.camera import BOX_SCALE, CROP_SIZE, apply_affine  # noqa: E402
+from shared.camera import BOX_SCALE, CROP_SIZE, apply_affine, zoom_affine  # noqa: E402
 from shared.sources import load_pool, read_id_list  # noqa: E402
 
 #: (scale, dx px, dy px) variants.
@@ -50,18 +50,12 @@ AUGMENTATIONS = {"as given": ZOOMS[:1], "zoom 0.9 / 1 / 1.1": ZOOMS, "shift 8 px
                  "zoom and shift, seven": ZOOMS + SHIFTS[1:]}
 
 
-def variant_affine(scale: float, dx: float = 0.0, dy: float = 0.0, size: int = CROP_SIZE) -> np.ndarray:
-    """(2, 3) affine of a size x size crop: zoom by ``scale`` about its centre, then shift by (dx, dy) px."""
-    c = size / 2.0
-    return np.array([[scale, 0.0, c * (1.0 - scale) + dx], [0.0, scale, c * (1.0 - scale) + dy]])
-
-
 class VariantPredictor:
     """A predictor answering with the mean 2D pose of warped variants of each crop (mapped back)."""
 
     def __init__(self, base: Predictor, variants: tuple[tuple[float, float, float], ...]) -> None:
         self.base, self.name, self.top_k = base, f"{base.name}+{len(variants)} variants", base.top_k
-        self.affines = [variant_affine(*v) for v in variants]
+        self.affines = [zoom_affine(CROP_SIZE, CROP_SIZE, *v) for v in variants]
 
     def predict(self, images: np.ndarray) -> dict[str, np.ndarray]:
         """images (B, 3, 220, 220) float32 RGB 0..255 -> the base's answers, poses_2d averaged over the variants."""

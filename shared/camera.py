@@ -126,6 +126,13 @@ def box_to_crop_affine(centre_x: float, centre_y: float, side: float, size: int 
     return np.array([[s, 0.0, size / 2.0 - s * centre_x], [0.0, s, size / 2.0 - s * centre_y]])
 
 
+def zoom_affine(width: int, height: int, scale: float, dx: float = 0.0, dy: float = 0.0) -> np.ndarray:
+    """(2, 3) affine of a width x height image (px): zoom by ``scale`` about its centre pixel
+    ((width - 1) / 2, (height - 1) / 2), then move the content by (dx, dy) px."""
+    cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
+    return np.array([[scale, 0.0, cx * (1 - scale) + dx], [0.0, scale, cy * (1 - scale) + dy]])
+
+
 def apply_affine(points: np.ndarray, affine: np.ndarray) -> np.ndarray:
     """Apply a (2, 3) affine to (..., 2) points."""
     return points @ affine[:, :2].T + affine[:, 2]

@@ -70,7 +70,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from shared.camera import CROP_SIZE, apply_affine, roll_view
+from shared.camera import CROP_SIZE, apply_affine, roll_view, zoom_affine
 from shared.clustering import PoseClasses, assign_nearest, flatten_poses, soft_class_targets
 from shared.errors import DataSourceError, InvalidInputError
 from shared.shards import decode_jpeg, iter_shard, list_shards
@@ -252,8 +252,7 @@ def zoom_sample(image: np.ndarray, pose_2d: np.ndarray, scale: float, shift: tup
     """Zoom an (H, W, 3) image by ``scale`` about its centre, then move its content by ``shift`` (dx, dy) px;
     (14, 2) px follows. The border is black."""
     h, w = image.shape[:2]
-    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
-    affine = np.array([[scale, 0.0, cx * (1 - scale) + shift[0]], [0.0, scale, cy * (1 - scale) + shift[1]]])
+    affine = zoom_affine(w, h, scale, *shift)
     out = cv2.warpAffine(image, affine, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                          borderValue=0)
     return out, apply_affine(pose_2d, affine).astype(np.float32)

@@ -1,16 +1,8 @@
 import numpy as np
 import pytest
 
-from benchmarks.crop_variants import VariantPredictor, variant_affine
+from benchmarks.crop_variants import VariantPredictor
 from shared.camera import apply_affine
-
-
-def test_variant_affine_zooms_about_the_centre_then_shifts():
-    a = variant_affine(0.5, 3.0, -2.0, size=220)
-    # The centre stays (then moves by the shift); the corner moves half way to the centre.
-    np.testing.assert_allclose(apply_affine(np.array([[110.0, 110.0], [0.0, 0.0], [220.0, 0.0]]), a),
-                               [[113.0, 108.0], [58.0, 53.0], [168.0, 53.0]])
-    np.testing.assert_allclose(variant_affine(1.0), [[1, 0, 0], [0, 1, 0]])
 
 
 class BrightestPixel:

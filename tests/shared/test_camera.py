@@ -150,3 +150,11 @@ def test_place_on_image_moves_joints_across_the_image_plane_and_keeps_depths():
     want[0, :2] += [100.0, -50.0]  # px / (0.04 px per mm)
     np.testing.assert_allclose(out, want, atol=1e-9)
     np.testing.assert_allclose(out[list(TORSO_JOINTS)].mean(axis=0), 0.0, atol=1e-9)
+
+
+def test_zoom_affine_zooms_about_the_centre_pixel_then_shifts():
+    a = cam.zoom_affine(221, 101, 0.5, 3.0, -2.0)
+    # The centre pixel (110, 50) stays, then moves by the shift; a corner moves half way to the centre.
+    np.testing.assert_allclose(cam.apply_affine(np.array([[110.0, 50.0], [0.0, 0.0], [220.0, 100.0]]), a),
+                               [[113.0, 48.0], [58.0, 23.0], [168.0, 73.0]])
+    np.testing.assert_allclose(cam.zoom_affine(220, 220, 1.0), [[1, 0, 0], [0, 1, 0]])
