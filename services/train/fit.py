@@ -505,12 +505,15 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
             "data_errors": train_stream.error_counts(), "init_from": init_from,
         }, ckpt_path)
 
+    validated_at = None  # the step this process last validated
+
     def run_validation() -> None:
-        nonlocal val
+        nonlocal val, validated_at
         if is_main:
             val = validate(net, classes, val_loader, device, settings.val_batches,
                            pose_2d_weight=settings.pose_2d_weight)
             log({"step": step, "val": val})
+        validated_at = step
 
     net.train()
     with stop_requests() as stop:  # SIGTERM: checkpoint after this step and return
@@ -556,7 +559,7 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
                 epoch, batch_in_epoch = epoch + 1, 0
     bar.close()
     stopped = bool(stop) and step < settings.max_steps
-    if not stopped and (step > start_step or not val):
+    if not stopped and (step > start_step or not val) and validated_at != step:  # once per step
         run_validation()
     save()
     if world > 1:

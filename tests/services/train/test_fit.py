@@ -47,6 +47,11 @@ def test_resume_continues_from_the_same_step_with_the_same_state(toy_shards, tmp
         torch.testing.assert_close(b[name], a[name], rtol=1e-5, atol=1e-6, msg=name)
 
 
+def test_each_step_is_validated_once_when_the_last_step_is_an_eval_step(toy_shards, tmp_path):
+    fit(toy_settings(toy_shards, tmp_path / "run", max_steps=4, eval_every=2))
+    assert [r["step"] for r in _logged(tmp_path / "run") if "val" in r] == [2, 4]
+
+
 def test_a_finished_run_is_not_overwritten_and_locked_settings_stay(trained_run):
     _, settings = trained_run
     with pytest.raises(InvalidInputError, match="--resume"):
