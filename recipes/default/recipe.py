@@ -1,7 +1,7 @@
 """The default model's recipe: synthesise, fit, evaluate on held-out real photos, export.
 
     python -m recipes.default.recipe [synth|fit|lift|finetune|eval|export|regressor|all|sweep|extend|park]
-        [--root DIR]
+        [--root DIR] [--attempt N]
 
 Steps:
 - ``synth``: the synthetic training set (paper section 3), shards in ROOT/shards.
@@ -24,7 +24,9 @@ Steps:
   through both stages at a short budget, in ROOT/sweep (``sweep``).
 - ``extend`` (not part of ``all``): the shipped model trained further from
   its weights.pt (config ``extend``), shipped when it beats the shipped card
-  on the held-out photos (``extend``).
+  on the held-out photos (``extend``). A round is deterministic, so one that
+  was not shipped comes out the same when run again: ``--attempt N`` runs it
+  once more with other seeds.
 - ``park`` (not part of ``all``): an unfinished ``extend`` round kept in the
   repository, in recipes/default/carry/, for ``extend`` in the next checkout
   to continue (``park``).
@@ -66,6 +68,8 @@ MODEL_DIR = REPO / MODEL_PATH
 CARRY_DIR = HERE / "carry"
 #: The files of a run directory that ``park`` keeps (the checkpoint, its log and its classes).
 RUN_FILES = ("checkpoint.pt", "metrics.jsonl", "classes.npz")
+#: How far ``extend --attempt N`` moves the round's seeds, per attempt after the first.
+ATTEMPT_SEED_STRIDE = 1000
 
 
 def run(cmd: list[str]) -> None:
@@ -269,7 +273,12 @@ def sweep(cfg: dict, root: Path) -> list[dict]:
     return rows
 
 
-def extend(cfg: dict, root: Path) -> dict:
+def extend_base(root: Path, version: str, attempt: int = 1) -> Path:
+    """The folder of an ``extend`` round from model ``version``: ROOT/extend-VERSION, -aN for attempt N > 1."""
+    return root / (f"extend-{version}" + (f"-a{attempt}" if attempt > 1 else ""))
+
+
+def extend(cfg: dict, root: Path, attempt: int = 1) -> dict:
     """The shipped model trained further, shipped in its place when it does better on the held-out photos.
 
     Stage 2 flattens but has not converged, and one session's compute may not afford the whole recipe
@@ -284,22 +293,26 @@ def extend(cfg: dict, root: Path) -> dict:
     The run is exported with its weights and measured on the held-out photos with the mean pose beside
     it; it replaces models/default when its 13-joint top-1 error is below the shipped card's, and its
     card's ``reproduce`` is the old one plus this step, at the commit it ran (the config of the next round
-    may differ). Resumable like the steps it is made of.
+    may differ). Resumable like the steps it is made of. A round is deterministic (its seeds follow from the
+    count of earlier rounds): ``attempt`` N > 1 runs it again in extend-VERSION-aN with both seeds moved by
+    (N - 1) x ATTEMPT_SEED_STRIDE, and the card's ``reproduce`` then names the attempt.
     Returns {"from", "to"} (px) and "shipped".
     """
     card = json.loads((MODEL_DIR / CARD_NAME).read_text())
-    weights, base, key = MODEL_DIR / WEIGHTS_NAME, root / f"extend-{card['version']}", f"lsp:lspet/onnx:{card['id']}"
+    weights, key = MODEL_DIR / WEIGHTS_NAME, f"lsp:lspet/onnx:{card['id']}"
+    base = extend_base(root, card["version"], attempt)
     more, commit = dict(cfg["extend"]), repo_commit()  # the config and code this round runs
     rounds = sum(c.startswith(EXTEND_COMMAND) for c in card["training"]["reproduce"])  # before this one
+    offset = rounds + (attempt - 1) * ATTEMPT_SEED_STRIDE
     images = more.pop("synthesis")
-    synth(cfg, root, base / "shards", {**images, "seed": images["seed"] + rounds})
+    synth(cfg, root, base / "shards", {**images, "seed": images["seed"] + offset})
     lift(cfg, root, base, classes=weights)
     carried = CARRY_DIR / base.name
     if carried.is_dir() and not (base / "finetune" / RUN_FILES[0]).exists():
         unpark(carried, base)
     tune = {k: v for k, v in cfg["finetune"].items() if k != "synthetic_shards"}
     fit(cfg, root, base / "finetune",
-        {**tune, **more, "seed": more["seed"] + rounds, "init_from": weights, "shards": extend_data(base)})
+        {**tune, **more, "seed": more["seed"] + offset, "init_from": weights, "shards": extend_data(base)})
     if not (base / "eval.json").exists():
         export(cfg, base / "finetune", base / "model", card["id"], weights=True)
         eval_real(cfg, base / "model", base / "eval.json", "--baseline")  # the mean pose: from weights.pt
@@ -311,8 +324,9 @@ def extend(cfg: dict, root: Path) -> dict:
     shipped = after < before
     if shipped:
         export(cfg, base / "finetune", MODEL_DIR, card["id"], base / "eval.json", weights=True)
+        command = EXTEND_COMMAND + (f" --attempt {attempt}" if attempt > 1 else "")
         set_reproduce(MODEL_DIR, [*card["training"]["reproduce"],
-                                  f"{EXTEND_COMMAND}  # from version {card['version']}, at commit {commit}"])
+                                  f"{command}  # from version {card['version']}, at commit {commit}"])
     print(f"extend: held-out top-1 {before:.2f} -> {after:.2f} px; "
           + ("shipped to models/default" if shipped else "not shipped (no better)"))
     return {"from": before, "to": after, "shipped": shipped}
@@ -328,7 +342,7 @@ def shard_hashes(folders: list[Path]) -> dict[str, list[str]]:
     return {f.name: [sha256_file(s) for s in list_shards(f)] for f in folders}
 
 
-def park(cfg: dict, root: Path) -> Path:
+def park(cfg: dict, root: Path, attempt: int = 1) -> Path:
     """The shipped model's unfinished ``extend`` round kept in the repository, for ``extend`` elsewhere.
 
     A round may need more time than one session has, and ROOT does not travel with a checkout: this
@@ -337,11 +351,12 @@ def park(cfg: dict, root: Path) -> Path:
     (the step, and the sha256 of every shard the run trains on). ``extend`` in a checkout holding it makes
     the same data again (synthesis and lift are deterministic), puts the run back and continues it; when
     the round is done it removes the folder. About 45 MB for the default model (weights and AdamW state).
-    Returns the folder; DataSourceError when the round has no checkpoint.
+    ``attempt``: the round's, as for ``extend``. Returns the folder; DataSourceError when the round has no
+    checkpoint.
     """
     from services.train.fit import load_checkpoint, log_until, save_atomic
 
-    base = root / f"extend-{json.loads((MODEL_DIR / CARD_NAME).read_text())['version']}"
+    base = extend_base(root, json.loads((MODEL_DIR / CARD_NAME).read_text())["version"], attempt)
     run_dir, out = base / "finetune", CARRY_DIR / base.name
     ckpt = load_checkpoint(run_dir)  # one read: a fit still running may replace the file meanwhile
     tmp = out.with_name(out.name + ".tmp")
@@ -389,15 +404,21 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("step", nargs="?", default="all", choices=(*STEPS, *EXTRA_STEPS, "all"))
     parser.add_argument("--root", type=Path, default=REPO / "var" / "recipes" / "default")
+    parser.add_argument("--attempt", type=int, default=1,
+                        help="extend and park: run the round again with other seeds (N >= 1; 1 is the round itself)")
     args = parser.parse_args(argv)
+    if args.attempt < 1 or (args.attempt > 1 and args.step not in ("extend", "park")):
+        parser.error("--attempt is a number from 1, for extend and park only")
     cfg = json.loads(CONFIG.read_text())
     root = args.root.resolve()
     for step in STEPS if args.step == "all" else (args.step,):
         if step == "export":
             export_run(cfg, root, MODEL_DIR, cfg["ship"], weights=True)
+        elif step in ("extend", "park"):
+            {"extend": extend, "park": park}[step](cfg, root, args.attempt)
         else:
             {"synth": synth, "fit": fit, "lift": lift, "finetune": finetune, "eval": evaluate,
-             "regressor": regressor, "sweep": sweep, "extend": extend, "park": park}[step](cfg, root)
+             "regressor": regressor, "sweep": sweep}[step](cfg, root)
 
 
 if __name__ == "__main__":

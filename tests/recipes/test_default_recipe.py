@@ -150,9 +150,10 @@ def test_the_sweep_is_a_step_of_its_own_and_its_candidates_are_named_once():
         {k: c[k] for k in ("arch", "num_classes")} for c in cfg["sweep"]["candidates"]]
 
 
-@pytest.mark.parametrize("after,shipped,rounds", [(29.5, True, 0), (31.5, False, 0), (29.5, True, 2)])
+@pytest.mark.parametrize("after,shipped,rounds,attempt", [(29.5, True, 0, 1), (31.5, False, 0, 1), (29.5, True, 2, 1),
+                                                          (29.5, True, 2, 3)])
 def test_extend_trains_the_shipped_model_further_and_ships_it_only_when_better(tmp_path, monkeypatch, after,
-                                                                               shipped, rounds):
+                                                                               shipped, rounds, attempt):
     from services.synth.local import build_parser as synth_parser
 
     cfg = json.loads(recipe.CONFIG.read_text())
@@ -180,13 +181,15 @@ def test_extend_trains_the_shipped_model_further_and_ships_it_only_when_better(t
             args["out"].write_text(json.dumps({"results": {key: {"pose_2d_px": {"top1": {"all": after}}}}}))
 
     monkeypatch.setattr(recipe, "run", run)
-    assert recipe.extend(cfg, tmp_path) == {"from": 31.0, "to": after, "shipped": shipped}
-    base = tmp_path / "extend-abc123"  # named by the starting model's version
+    assert recipe.extend(cfg, tmp_path, attempt) == {"from": 31.0, "to": after, "shipped": shipped}
+    # Named by the starting model's version (and the attempt, after the first).
+    base = tmp_path / ("extend-abc123" + ("-a3" if attempt == 3 else ""))
+    offset = rounds + (attempt - 1) * recipe.ATTEMPT_SEED_STRIDE  # an attempt moves both seeds
     assert [a["command"] for a in ran] == ["synth", "lift", "fit", "export", "eval"] + ["export"] * shipped
     synth_args, lifted, tune, scratch, evaluation = ran[:5]
     assert synth_args["out"] == base / "shards" and synth_args["views_per_pose"] == cfg["synthesis"]["views_per_pose"]
     assert synth_args["num_poses"] == cfg["extend"]["synthesis"]["num_poses"]
-    assert synth_args["seed"] == cfg["extend"]["synthesis"]["seed"] + rounds != cfg["synthesis"]["seed"]  # new images
+    assert synth_args["seed"] == cfg["extend"]["synthesis"]["seed"] + offset != cfg["synthesis"]["seed"]  # new images
     assert lifted["classes"] == model_dir / "weights.pt" and lifted["out"] == base / "lifted"
     assert tune["init_from"] == model_dir / "weights.pt" and tune["shards"] == [base / "lifted", base / "shards"]
     assert tune["run_dir"] == base / "finetune" and tune["lr"] == cfg["extend"]["lr"]
@@ -196,7 +199,7 @@ def test_extend_trains_the_shipped_model_further_and_ships_it_only_when_better(t
     assert tune["backbone_blocks"] == cfg["extend"]["backbone_blocks"] > 0
     assert tune["shift_jitter"] == cfg["extend"]["shift_jitter"] > 0
     # New augmentation draws each round: the lifted photos keep their sample ids from round to round.
-    assert tune["seed"] == cfg["extend"]["seed"] + rounds
+    assert tune["seed"] == cfg["extend"]["seed"] + offset
     assert scratch["out"] == base / "model" and scratch["weights"]
     assert evaluation["baseline"] and evaluation["model"] == base / "model" and not evaluation["baseline_shards"]
     reproduce = json.loads((model_dir / "model.json").read_text())["training"]["reproduce"]
@@ -205,11 +208,18 @@ def test_extend_trains_the_shipped_model_further_and_ships_it_only_when_better(t
         commit = recipe.repo_commit()  # the round's code and config
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=recipe.REPO, capture_output=True, text=True).stdout
         assert len(commit.split("+")[0]) == 12 and head.startswith(commit.split("+")[0])
-        assert reproduce == [*card["training"]["reproduce"],
-                             f"python -m recipes.default.recipe extend  # from version abc123, at commit {commit}"]
+        command = "python -m recipes.default.recipe extend" + (" --attempt 3" if attempt == 3 else "")
+        assert reproduce == [*card["training"]["reproduce"], f"{command}  # from version abc123, at commit {commit}"]
     else:
         assert reproduce == card["training"]["reproduce"]
     assert "extend" in recipe.EXTRA_STEPS and "extend" not in recipe.STEPS
+
+
+@pytest.mark.parametrize("argv", [["fit", "--attempt", "2"], ["extend", "--attempt", "0"], ["all", "--attempt", "3"]])
+def test_attempt_is_refused_outside_extend_and_park(argv, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        recipe.main(argv)
+    assert exit_.value.code == 2 and "--attempt" in capsys.readouterr().err
 
 
 def test_repo_commit_marks_changed_code_but_not_a_replaced_model(tmp_path, monkeypatch):
@@ -314,4 +324,6 @@ def test_park_without_a_checkpoint_is_a_clear_error(tmp_path, monkeypatch):
     monkeypatch.setattr(recipe, "CARRY_DIR", tmp_path / "carry")
     with pytest.raises(DataSourceError, match="no checkpoint"):
         recipe.park({}, tmp_path / "root")
+    with pytest.raises(DataSourceError, match="extend-abc123-a2/finetune"):  # an attempt's round, by its folder
+        recipe.park({}, tmp_path / "root", attempt=2)
     assert not (tmp_path / "carry").exists()
