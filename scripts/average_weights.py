@@ -31,11 +31,15 @@ def average_checkpoints(ckpts: list[dict]) -> dict:
     if not ckpts:
         raise InvalidInputError("no checkpoints to average")
     first = ckpts[0]
+
+    def shapes(ckpt: dict) -> dict[str, tuple[int, ...]]:
+        return {k: tuple(v.shape) for k, v in ckpt["model"].items()}
+
+    first_shapes, first_means = shapes(first), np.asarray(first["classes"]["means_3d"])
     for other in ckpts[1:]:
-        shapes = {k: tuple(v.shape) for k, v in other["model"].items()}
-        if shapes != {k: tuple(v.shape) for k, v in first["model"].items()}:
+        if shapes(other) != first_shapes:
             raise InvalidInputError("the checkpoints are not the same network (parameter names or shapes differ)")
-        if not np.array_equal(np.asarray(other["classes"]["means_3d"]), np.asarray(first["classes"]["means_3d"])):
+        if not np.array_equal(np.asarray(other["classes"]["means_3d"]), first_means):
             raise InvalidInputError("the checkpoints have different pose classes")
     state = {k: torch.stack([c["model"][k].float() for c in ckpts]).mean(0).to(v.dtype)
              if v.is_floating_point() else v.clone() for k, v in first["model"].items()}
