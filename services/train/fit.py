@@ -58,7 +58,7 @@ from services.train.data import (Augment, LabelSet, ShardStream, draw_rolls, mak
                                  resolve_shards)
 from services.train.evaluate import Evaluation, answer_arrays
 from services.train.models import (APPENDABLE, CLASS_HEADS, GROWABLE, ExportGraph, PoseNet, build_model,
-                                   encode_regression_targets, split_hybrid)
+                                   encode_regression_targets, join_heads, split_hybrid)
 
 CHECKPOINT_NAME = "checkpoint.pt"
 METRICS_NAME = "metrics.jsonl"
@@ -409,9 +409,10 @@ def validate(net: PoseNet, classes: PoseClasses | None, loader, device: torch.de
         if i >= max_batches:
             break
         images = batch["image"].to(device, non_blocking=True).float()
-        out = net(images)
-        losses.append(float(batch_loss(net, net.head_type, batch, device, pose_2d_weight, out=out)[0]))
-        ev.add_batch(answer_arrays(graph.answer(out, images)), batch, with_classes=classes is not None)
+        out, heatmaps = net(images, heatmaps=True)
+        losses.append(float(batch_loss(net, net.head_type, batch, device, pose_2d_weight,
+                                       out=join_heads(out, heatmaps))[0]))
+        ev.add_batch(answer_arrays(graph.answer(out, heatmaps, images)), batch, with_classes=classes is not None)
     summary = ev.summary()
     net.train(was_training)
     if losses:

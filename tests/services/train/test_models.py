@@ -197,6 +197,44 @@ def test_the_flip_graph_runs_on_the_device_of_its_net(refine):
     assert shapes == [(2, 3), (2, 3), (2, 3, 14, 3), (2, 3, 14, 2)]
 
 
+def test_unmirror_heatmaps_puts_a_mirrored_peak_back_on_the_image_joint():
+    # A peak of the right ankle (joint 0) in the mirrored image's column c is the left ankle's
+    # (joint 5) in the image's column w - 1 - c; the rows stay.
+    h = torch.full((1, 14, 3, 4), -50.0)
+    h[0, 0, 2, 0] = 50.0
+    back = models.unmirror_heatmaps(h)
+    assert back[0, 5, 2, 3] == 50.0 and back[0, 5].sum() == 50.0 - 11 * 50.0
+    torch.testing.assert_close(models.unmirror_heatmaps(back), h)  # an involution
+
+
+def test_the_flip_averages_the_heatmap_scores_so_a_sure_pass_outvotes_a_hesitating_one():
+    # A net whose branch is sure of a joint in the image and hesitates between that place and another
+    # in its mirror. Averaging the two answers would land between the places; averaging the scores
+    # (the geometric mean of the two distributions) keeps the place both give weight to. Worked by hand
+    # on a 1 x 4 grid of 55 px cells (centres 27.5, 82.5, 137.5, 192.5 px).
+    net = models.build_model("compact", "hybrid", 2).eval()
+    image_scores = torch.tensor([[-9.0, 5.0, -9.0, -9.0]])   # cell 1
+    mirror_scores = torch.tensor([[0.0, -9.0, 0.5, -9.0]])   # in the mirror's frame; back: cells 1 and 3
+
+    def forward(image, heatmaps=True):
+        mirrored = bool(image[0, 0, 0, 0] == 1.0)
+        h = torch.full((1, 14, 1, 4), -30.0)
+        h[0, 3 if mirrored else 2] = mirror_scores if mirrored else image_scores  # l_hip 3 -> r_hip 2
+        return torch.zeros(1, 2), h
+
+    net.forward = forward
+    graph = models.ExportGraph(net, torch.zeros(2, 14, 3), torch.zeros(2, 14, 2), top_k=1, flip=True)
+    image = torch.zeros(1, 3, 220, 220)
+    image[0, 0, 0, -1] = 1.0  # the mirrored image has its marker at [0, 0]
+    with torch.no_grad():
+        u = float(graph(image)[3][0, 0, 2, 0])
+    # The mean of [-9, 5, -9, -9] and the mirror's scores reversed, [-9, 0.5, -9, 0]; then the half px
+    # between the cell grid's mirror and the pixel grid's (FLIP_SHIFT_PX).
+    p = torch.softmax(torch.tensor([-9.0, 2.75, -9.0, -4.5]), 0)
+    assert u == pytest.approx(float((p * torch.tensor([27.5, 82.5, 137.5, 192.5])).sum()) - 0.5, abs=1e-3)
+    assert abs(u - 82.0) < 0.1  # the answers' mean would be about 103 px
+
+
 @pytest.mark.parametrize("head", ["classifier", "hybrid"])
 def test_test_time_flip_answers_an_image_and_its_mirror_alike(head):
     # With the flip, the answer to the mirrored image is the mirror of the answer to the image.
