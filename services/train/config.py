@@ -70,6 +70,10 @@ class Settings(BaseSettings):
     pose_2d_weight: float = Field(POSE_2D_WEIGHT, ge=0.0, description="hybrid head: weight of the 2D branch's L1 loss "
                                   "(px / 220, summed over u and v, mean over the visible joints) beside the "
                                   "cross-entropy")
+    heatmap_weight: float = Field(0.0, ge=0.0, description="hybrid head: weight of a cross-entropy between each "
+                                  "visible joint's heatmap (a softmax over its cells) and a Gaussian of one cell "
+                                  "about the annotated joint, mean over those inside the box; 0: off (the L1 alone "
+                                  "leaves how the heatmap spreads around its mean free)")
     soft_label_px: float = Field(0.0, ge=0.0, description="lifted real photos train toward softmax(-2D fit / this) "
                                  "over the classes (px); 0: their one best class")
 

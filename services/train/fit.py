@@ -364,18 +364,51 @@ def joint_l1(pred: torch.Tensor, target: torch.Tensor, visible: torch.Tensor) ->
     return (per_joint * weight).sum() / weight.sum().clamp(min=1.0)
 
 
+#: The spread of ``heatmap_ce``'s target about an annotated joint, in cells of the 2D branch's grid.
+HEATMAP_SIGMA_CELLS = 1.0
+
+
+def heatmap_ce(heatmaps: torch.Tensor, target: torch.Tensor, visible: torch.Tensor,
+               sigma_cells: float = HEATMAP_SIGMA_CELLS, size: float = CROP_SIZE) -> torch.Tensor:
+    """Mean over the visible joints inside the box of the cross-entropy of each heatmap's softmax over
+    its cells against a Gaussian of ``sigma_cells`` about the joint (normalised over the cells).
+
+    heatmaps: (B, 14, h, w) scores over cells tiling a ``size`` px square (``models.soft_argmax``);
+    target: (B, 14, 2) px; visible: (B, 14) bool. Returns a scalar, nats (a uniform heatmap scores
+    log(h w); no heatmap scores below the target's own entropy).
+    """
+    b, j, h, w = heatmaps.shape
+    log_p = torch.log_softmax(heatmaps.float().reshape(b, j, h * w), dim=-1)
+    cu, cv = size / w, size / h  # px per cell
+    du = ((torch.arange(w, device=target.device) + 0.5) * cu - target[..., 0, None]) / cu  # (B, 14, w) cells
+    dv = ((torch.arange(h, device=target.device) + 0.5) * cv - target[..., 1, None]) / cv  # (B, 14, h)
+    d2 = du[..., None, :] ** 2 + dv[..., :, None] ** 2  # (B, 14, h, w)
+    q = torch.softmax(-d2.reshape(b, j, h * w) / (2.0 * sigma_cells ** 2), dim=-1)
+    inside = visible & (target >= 0).all(dim=-1) & (target < size).all(dim=-1)
+    weight = inside.to(log_p.dtype)
+    return (-(q * log_p).sum(dim=-1) * weight).sum() / weight.sum().clamp(min=1.0)
+
+
 def batch_loss(net: nn.Module, head: str, batch: dict, device: torch.device,
                pose_2d_weight: float = POSE_2D_WEIGHT, out: torch.Tensor | None = None,
-               autocast: torch.dtype | None = None) -> tuple[torch.Tensor, dict]:
+               autocast: torch.dtype | None = None, heatmap_weight: float = 0.0,
+               heatmaps: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
     """The loss of one stream batch: cross-entropy over the K classes (plus, for the hybrid
-    head, ``pose_2d_weight`` times the 2D branch's ``joint_l1``), or the MSE of the normalised
-    70-D regression target. ``out``: the net's output for the batch, when already run;
-    ``autocast``: run the net under autocast to this dtype (``resolve_precision``); the loss
-    is computed in float32 either way.
-    Returns (loss, {"accuracy"} for the class heads, and "joint_l1")."""
+    head, ``pose_2d_weight`` times the 2D branch's ``joint_l1`` and ``heatmap_weight`` times its
+    ``heatmap_ce``), or the MSE of the normalised 70-D regression target. ``out`` (and for the
+    heatmap term ``heatmaps``): the net's output for the batch, when already run (``heatmaps=True``
+    and ``join_heads``); ``autocast``: run the net under autocast to this dtype
+    (``resolve_precision``); the loss is computed in float32 either way.
+    Returns (loss, {"accuracy"} for the class heads, and "joint_l1", and "heatmap_ce")."""
+    with_heatmaps = head == "hybrid" and heatmap_weight > 0
     if out is None:
         with torch.autocast(device.type, dtype=autocast or torch.bfloat16, enabled=autocast is not None):
-            out = net(batch["image"].to(device, non_blocking=True).float())
+            images = batch["image"].to(device, non_blocking=True).float()
+            if with_heatmaps:
+                layer, heatmaps = net(images, heatmaps=True)
+                out = join_heads(layer, heatmaps)
+            else:
+                out = net(images)
     out = out.float()
     if head in CLASS_HEADS:
         logits, pose_2d = split_hybrid(out) if head == "hybrid" else (out, None)
@@ -387,6 +420,12 @@ def batch_loss(net: nn.Module, head: str, batch: dict, device: torch.device,
             l1 = joint_l1(pose_2d, batch["pose_2d"].to(device), batch["visible"].to(device))
             loss = loss + pose_2d_weight * l1
             extra["joint_l1"] = float(l1.detach())
+        if with_heatmaps:
+            if heatmaps is None:
+                raise ValueError("the heatmap loss needs the 2D branch's heatmaps beside the output")
+            ce = heatmap_ce(heatmaps, batch["pose_2d"].to(device), batch["visible"].to(device))
+            loss = loss + heatmap_weight * ce
+            extra["heatmap_ce"] = float(ce.detach())
         return loss, extra
     target = encode_regression_targets(batch["pose_3d"].to(device), batch["pose_2d"].to(device))
     return nn.functional.mse_loss(out, target), {}
@@ -394,7 +433,7 @@ def batch_loss(net: nn.Module, head: str, batch: dict, device: torch.device,
 
 @torch.no_grad()
 def validate(net: PoseNet, classes: PoseClasses | None, loader, device: torch.device, max_batches: int,
-             top_k: int = MAX_TOP_K, pose_2d_weight: float = POSE_2D_WEIGHT) -> dict:
+             top_k: int = MAX_TOP_K, pose_2d_weight: float = POSE_2D_WEIGHT, heatmap_weight: float = 0.0) -> dict:
     """Loss and pose metrics (``evaluate.Evaluation``) on at most ``max_batches`` validation batches."""
     was_training = net.training
     net.eval()
@@ -410,8 +449,8 @@ def validate(net: PoseNet, classes: PoseClasses | None, loader, device: torch.de
             break
         images = batch["image"].to(device, non_blocking=True).float()
         out, heatmaps = net(images, heatmaps=True)
-        losses.append(float(batch_loss(net, net.head_type, batch, device, pose_2d_weight,
-                                       out=join_heads(out, heatmaps))[0]))
+        losses.append(float(batch_loss(net, net.head_type, batch, device, pose_2d_weight, join_heads(out, heatmaps),
+                                       heatmap_weight=heatmap_weight, heatmaps=heatmaps)[0]))
         ev.add_batch(answer_arrays(graph.answer(out, heatmaps, images)), batch, with_classes=classes is not None)
     summary = ev.summary()
     net.train(was_training)
@@ -512,7 +551,7 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
         nonlocal val, validated_at
         if is_main:
             val = validate(net, classes, val_loader, device, settings.val_batches,
-                           pose_2d_weight=settings.pose_2d_weight)
+                           pose_2d_weight=settings.pose_2d_weight, heatmap_weight=settings.heatmap_weight)
             log({"step": step, "val": val})
         validated_at = step
 
@@ -528,7 +567,7 @@ def fit(settings: Settings, resume: bool = False, command: str | None = None) ->
             batches_this_pass = 0
             for batch in loader:
                 loss, extra = batch_loss(model, settings.head, batch, device, settings.pose_2d_weight,
-                                         autocast=autocast)
+                                         autocast=autocast, heatmap_weight=settings.heatmap_weight)
                 optimiser.zero_grad(set_to_none=True)
                 loss.backward()
                 optimiser.step()

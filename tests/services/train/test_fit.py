@@ -1,5 +1,6 @@
 import json
 
+import numpy as np
 import pytest
 import torch
 from pydantic import ValidationError
@@ -214,6 +215,62 @@ def test_hybrid_run_trains_its_2d_branch_and_exports_both_answers(toy_shards, tm
     assert refined["version"] != classes["version"]
     flipped = export_model(result.checkpoint, tmp_path / "flipped", flip=True)
     assert flipped["test_time_flip"] and not refined["test_time_flip"]
+
+
+def test_heatmap_ce_known_answers():
+    from services.train.fit import heatmap_ce
+
+    visible = torch.ones(1, 14, dtype=torch.bool)
+    target = torch.full((1, 14, 2), 110.0)
+    # A uniform heatmap scores log(h w), wherever the target lies.
+    assert float(heatmap_ce(torch.zeros(1, 14, 4, 5), target, visible)) == pytest.approx(np.log(20), rel=1e-6)
+    # A target on a cell centre with a narrow Gaussian is that one cell: the cross-entropy is -log p of it.
+    # 4 x 4 cells of 55 px: cell (row 1, column 2) has its centre at u = 137.5, v = 82.5 px.
+    target[0, :] = torch.tensor([137.5, 82.5])
+    h = torch.zeros(1, 14, 4, 4)
+    h[..., 1, 2] = 3.0
+    want = -np.log(np.exp(3.0) / (np.exp(3.0) + 15))
+    assert float(heatmap_ce(h, target, visible, sigma_cells=0.05)) == pytest.approx(want, rel=1e-5)
+    # Against the brute-force sum for a broad Gaussian and random scores, counting the visible joints
+    # inside the box only.
+    torch.manual_seed(0)
+    h = torch.randn(2, 14, 3, 4)
+    target = torch.rand(2, 14, 2) * 220
+    target[0, 3] = torch.tensor([-5.0, 100.0])  # visible but outside the box: not counted
+    visible = torch.rand(2, 14) > 0.3
+    visible[0, 3] = True
+    total, n = 0.0, 0
+    for b in range(2):
+        for j in range(14):
+            if not visible[b, j] or j == 3 and b == 0:
+                continue
+            logp = torch.log_softmax(h[b, j].flatten(), 0)
+            q = torch.tensor([np.exp(-(((c + 0.5) * 55 - float(target[b, j, 0])) ** 2 / 55 ** 2
+                                       + ((r + 0.5) * 220 / 3 - float(target[b, j, 1])) ** 2 / (220 / 3) ** 2)
+                                     / (2 * 1.5 ** 2)) for r in range(3) for c in range(4)])
+            total += float(-(q / q.sum() * logp).sum())
+            n += 1
+    assert float(heatmap_ce(h, target, visible, sigma_cells=1.5)) == pytest.approx(total / n, rel=1e-5)
+    assert float(heatmap_ce(h, target, torch.zeros(2, 14, dtype=torch.bool))) == 0.0
+
+
+def test_the_heatmap_loss_joins_the_hybrid_loss_when_weighted(toy_shards, tmp_path):
+    from services.train.data import ShardStream, make_loader, resolve_shards
+    from services.train.fit import batch_loss, graph_from_checkpoint, heatmap_ce
+
+    result = fit(toy_settings(toy_shards, tmp_path / "hybrid", head="hybrid", max_steps=2, heatmap_weight=0.5))
+    assert result.last_log["heatmap_ce"] > 0  # logged beside the loss
+    graph, classes = graph_from_checkpoint(load_checkpoint(result.checkpoint), TOY_CLASSES)
+    net = graph.net.eval()
+    batch = next(iter(make_loader(ShardStream(resolve_shards([toy_shards]), split="all", classes=classes), 4, 0,
+                                    drop_last=False)))
+    with torch.no_grad():
+        plain, _ = batch_loss(net, "hybrid", batch, torch.device("cpu"))
+        weighted, extra = batch_loss(net, "hybrid", batch, torch.device("cpu"), heatmap_weight=0.5)
+        _, heatmaps = net(batch["image"].float(), heatmaps=True)
+    ce = heatmap_ce(heatmaps, batch["pose_2d"], batch["visible"])
+    assert extra["heatmap_ce"] == pytest.approx(float(ce), rel=1e-5)
+    assert float(weighted) == pytest.approx(float(plain) + 0.5 * float(ce), rel=1e-5)
 
 
 def test_validate_runs_the_net_once_per_batch_and_matches_the_two_pass_reference(toy_shards, tmp_path):
