@@ -69,8 +69,8 @@ class's mirror (``shared.clustering.mirror_classes``), and for the hybrid the
 compute). Averaging the scores multiplies the two spatial distributions
 (their geometric mean): where one pass hesitates between two places, a left
 and a right ankle say, the other's vote decides, where averaging the two
-answers would land between them (0.29 px better on the held-out LSPET photos
-with the same weights, 23.25 -> 22.96, every joint group but the elbows).
+answers would land between them (the same weights on the held-out LSPET
+photos: 23.25 -> 22.96 px, the head, feet and hands gaining most).
 """
 
 from __future__ import annotations
