@@ -58,7 +58,7 @@ from services.train.data import (Augment, LabelSet, ShardStream, draw_rolls, mak
                                  resolve_shards)
 from services.train.evaluate import Evaluation, answer_arrays
 from services.train.models import (APPENDABLE, CLASS_HEADS, GROWABLE, ExportGraph, PoseNet, build_model,
-                                   encode_regression_targets, join_heads, split_hybrid)
+                                   cell_centres, encode_regression_targets, join_heads, split_hybrid)
 
 CHECKPOINT_NAME = "checkpoint.pt"
 METRICS_NAME = "metrics.jsonl"
@@ -379,9 +379,9 @@ def heatmap_ce(heatmaps: torch.Tensor, target: torch.Tensor, visible: torch.Tens
     """
     b, j, h, w = heatmaps.shape
     log_p = torch.log_softmax(heatmaps.float().reshape(b, j, h * w), dim=-1)
-    cu, cv = size / w, size / h  # px per cell
-    du = ((torch.arange(w, device=target.device) + 0.5) * cu - target[..., 0, None]) / cu  # (B, 14, w) cells
-    dv = ((torch.arange(h, device=target.device) + 0.5) * cv - target[..., 1, None]) / cv  # (B, 14, h)
+    target = target.float()
+    du = (cell_centres(w, size, target) - target[..., 0, None]) / (size / w)  # (B, 14, w) cells
+    dv = (cell_centres(h, size, target) - target[..., 1, None]) / (size / h)  # (B, 14, h)
     d2 = du[..., None, :] ** 2 + dv[..., :, None] ** 2  # (B, 14, h, w)
     q = torch.softmax(-d2.reshape(b, j, h * w) / (2.0 * sigma_cells ** 2), dim=-1)
     inside = visible & (target >= 0).all(dim=-1) & (target < size).all(dim=-1)

@@ -172,6 +172,12 @@ def _compact_features() -> tuple[nn.Module, int]:
     return features, 256
 
 
+def cell_centres(n: int, size: float = CROP_SIZE, like: torch.Tensor | None = None) -> torch.Tensor:
+    """(n,) px: the centres of n cells tiling ``size`` px, (i + 0.5) * size / n (dtype and device of ``like``)."""
+    kind = {} if like is None else {"dtype": like.dtype, "device": like.device}
+    return (torch.arange(n, **kind) + 0.5) * (size / n)
+
+
 def soft_argmax(logits: torch.Tensor, size: float = CROP_SIZE) -> torch.Tensor:
     """Expected position under a spatial softmax.
 
@@ -183,8 +189,7 @@ def soft_argmax(logits: torch.Tensor, size: float = CROP_SIZE) -> torch.Tensor:
         logits = logits.float()
     b, j, h, w = logits.shape
     prob = torch.softmax(logits.reshape(b, j, h * w), dim=-1).reshape(b, j, h, w)
-    us = (torch.arange(w, dtype=logits.dtype, device=logits.device) + 0.5) * (size / w)
-    vs = (torch.arange(h, dtype=logits.dtype, device=logits.device) + 0.5) * (size / h)
+    us, vs = cell_centres(w, size, logits), cell_centres(h, size, logits)
     return torch.stack([(prob.sum(dim=2) * us).sum(dim=-1), (prob.sum(dim=3) * vs).sum(dim=-1)], dim=-1)
 
 
