@@ -18,3 +18,4 @@ OPENBLAS_NUM_THREADS=1 "$PY" benchmarks/synth_workers_bench.py | tee "$out/synth
 "$PY" benchmarks/infer_load.py --model-dir models/default --duration 10 | tee "$out/infer_load.txt"
 "$PY" benchmarks/pose_coverage.py --k 500 1000 2000 | tee "$out/pose_coverage.txt"
 "$PY" benchmarks/crop_variants.py --model-dir models/default | tee "$out/crop_variants.txt"
+"$PY" benchmarks/flip_decodes.py --weights models/default/weights.pt | tee "$out/flip_decodes.txt"

@@ -1,0 +1,163 @@
+"""A hybrid model's 2D pose on the held-out real photos under other decodes of its heatmaps.
+
+    python benchmarks/flip_decodes.py
+    python benchmarks/flip_decodes.py --weights models/default/weights.pt --lsp ../shared/data/lspet \\
+        --include-ids recipes/default/val_ids.json
+
+Each held-out photo is cut out with the DESIGN box (``services.train eval``'s
+crop) and run through the network twice, as given and mirrored. The rows
+decode the two passes' 2D branch heatmaps in several ways (the served graph's
+own answers, with and without the flip, are two of them, from
+``models.ExportGraph``), and the errors are given over the 13 joints, on each
+half of the photos (file order) and per group as in the paper's Table 4.
+Then the served answer's error profile per joint: mean, median, the share of
+errors over ``GROSS_PX`` and their share of the sum, and how often the other
+side's joint lies over ``SWAP_MARGIN_PX`` closer to the answer (a left/right
+swap).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run as a script: make the repo's packages importable
+    sys.path.insert(0, str(REPO))
+
+from services.train.evaluate import crop_pool_entry  # noqa: E402
+from services.train.fit import graph_from_checkpoint, load_checkpoint  # noqa: E402
+from services.train.models import (FLIP_SHIFT_PX, cell_centres, soft_argmax,  # noqa: E402
+                                   unmirror_heatmaps)
+from shared.camera import CROP_SIZE  # noqa: E402
+from shared.errors import InvalidInputError  # noqa: E402
+from shared.metrics import group_errors, pose_2d_error  # noqa: E402
+from shared.skeleton import FLIP_PERM, JOINTS  # noqa: E402
+from shared.sources import load_pool, mirror_pose, read_id_list  # noqa: E402
+
+GROSS_PX = 40.0
+SWAP_MARGIN_PX = 20.0
+TEMPERATURES = (0.7, 0.85, 1.5, 2.0)
+WINDOWS = (1, 3, 6)
+PRIOR_SIGMAS_PX = (30.0, 60.0, 90.0)
+
+
+def windowed_soft_argmax(heatmaps: torch.Tensor, radius: int) -> torch.Tensor:
+    """soft_argmax over the cells within ``radius`` (Chebyshev, cells) of each map's top cell.
+
+    heatmaps: (B, J, h, w) scores. Returns (B, J, 2) px in the 220 box.
+    """
+    b, j, h, w = heatmaps.shape
+    top = heatmaps.reshape(b, j, h * w).argmax(dim=-1)
+    rows, cols = top // w, top % w
+    near = (((torch.arange(h).view(1, 1, h, 1) - rows[..., None, None]).abs() <= radius)
+            & ((torch.arange(w).view(1, 1, 1, w) - cols[..., None, None]).abs() <= radius))
+    return soft_argmax(heatmaps.masked_fill(~near, float("-inf")))
+
+
+def gaussian_prior(pose_2d: torch.Tensor, sigma_px: float, h: int, w: int) -> torch.Tensor:
+    """Log of an isotropic Gaussian of ``sigma_px`` about each joint of ``pose_2d`` (B, J, 2) px, on the
+    branch's grid of h x w cells: (B, J, h, w), to add to its scores."""
+    du = cell_centres(w) - pose_2d[..., 0, None]
+    dv = cell_centres(h) - pose_2d[..., 1, None]
+    return -(du[..., None, :] ** 2 + dv[..., :, None] ** 2) / (2.0 * sigma_px ** 2)
+
+
+def error_profile(errors: np.ndarray, swapped: np.ndarray) -> dict[str, dict[str, float]]:
+    """Per joint, from (N, 14) NaN-masked errors of the answer and of its sides swapped (px):
+    {joint: {"mean", "median", "gross", "gross_share_of_sum", "swap"}} (shares in [0, 1])."""
+    profile = {}
+    for j, name in enumerate(JOINTS):
+        seen = ~np.isnan(errors[:, j])
+        e, s = errors[seen, j], swapped[seen, j]
+        gross = e > GROSS_PX
+        profile[name] = {"mean": float(e.mean()), "median": float(np.median(e)), "gross": float(gross.mean()),
+                         "gross_share_of_sum": float(e[gross].sum() / e.sum()),
+                         "swap": float((s < e - SWAP_MARGIN_PX).mean())}
+    return profile
+
+
+def held_out_crops(lsp: Path, ids: set[str]) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+    """(images (N, 3, 220, 220) float32 RGB, pose_2d (N, 14, 2) px, visible (N, 14)) of the held-out photos."""
+    pool = load_pool([("lsp", lsp)], mirror=False)
+    crops, poses, visible = [], [], []
+    for i, pid in enumerate(pool.ids):
+        if pid not in ids:
+            continue
+        try:
+            crop, pose = crop_pool_entry(pool, i)
+        except InvalidInputError:
+            continue
+        crops.append(crop[:, :, ::-1].transpose(2, 0, 1))
+        poses.append(pose)
+        visible.append(pool.visible[i])
+    return torch.from_numpy(np.stack(crops).astype(np.float32)), np.stack(poses), np.stack(visible)
+
+
+@torch.no_grad()
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--weights", type=Path, default=REPO / "models" / "default" / "weights.pt")
+    parser.add_argument("--lsp", type=Path, default=REPO.parent / "shared" / "data" / "lspet")
+    parser.add_argument("--include-ids", type=Path, default=REPO / "recipes" / "default" / "val_ids.json")
+    parser.add_argument("--batch-size", type=int, default=32)
+    args = parser.parse_args()
+    ckpt = load_checkpoint(args.weights)
+    served, _ = graph_from_checkpoint(ckpt, top_k=1, flip=True)
+    plain, _ = graph_from_checkpoint(ckpt, top_k=1)
+    class_means, _ = graph_from_checkpoint(ckpt, top_k=1, refine=False, flip=True)
+    if served.net.head_type != "hybrid":
+        parser.error(f"{args.weights} is a {served.net.head_type!r} model; this study needs the hybrid head")
+    images, gt, visible = held_out_crops(args.lsp, read_id_list(args.include_ids))
+
+    parts: dict[str, list[torch.Tensor]] = {"h": [], "h_m": [], "served": [], "plain": [], "class": []}
+    for start in range(0, len(images), args.batch_size):
+        x = images[start:start + args.batch_size]
+        parts["h"].append(served.net(x, heatmaps=True)[1])
+        parts["h_m"].append(served.net(torch.flip(x, dims=[3]), heatmaps=True)[1])
+        for name, graph in (("served", served), ("plain", plain), ("class", class_means)):
+            parts[name].append(graph(x)[3][:, 0])
+    h, h_m, served_2d, plain_2d, class_2d = (torch.cat(parts[k]) for k in parts)
+    scores = 0.5 * (h + unmirror_heatmaps(h_m))
+    shift = torch.tensor(FLIP_SHIFT_PX)
+    mirrored_back = torch.from_numpy(mirror_pose(soft_argmax(h_m).numpy(), CROP_SIZE))
+    decodes = {
+        "one pass (the graph without the flip)": plain_2d,
+        "the flip: the two answers averaged": 0.5 * (soft_argmax(h) + mirrored_back),
+        "the flip: the heatmap scores averaged (the graph, served)": served_2d,
+        **{f"  scores x {t}": soft_argmax(t * scores) + shift for t in TEMPERATURES},
+        **{f"  scores, window r = {r} cells": windowed_soft_argmax(scores, r) + shift for r in WINDOWS},
+        **{f"  scores + top class prior, sigma {s:.0f} px": soft_argmax(
+            scores + gaussian_prior(class_2d, s, *scores.shape[-2:])) + shift for s in PRIOR_SIGMAS_PX},
+    }
+    half = len(gt) // 2
+    rows = {}
+    for name, pose in decodes.items():
+        errors = pose_2d_error(pose.numpy(), gt, visible)
+        rows[name] = {**group_errors(errors), "first_half": group_errors(errors[:half])["all"],
+                      "second_half": group_errors(errors[half:])["all"]}
+    print(f"{args.weights}: {len(gt)} held-out photos, 2D error px over the 13 joints")
+    groups = ("feet", "knees", "hips", "hands", "elbows", "shoulders", "head")
+    print(f"{'decode':58s} {'all':>6s} {'1st':>6s} {'2nd':>6s} " + " ".join(f"{g:>9s}" for g in groups))
+    for name, r in rows.items():
+        print(f"{name:58s} {r['all']:6.2f} {r['first_half']:6.2f} {r['second_half']:6.2f} "
+              + " ".join(f"{r[g]:9.1f}" for g in groups))
+
+    served_np = served_2d.numpy()
+    profile = error_profile(pose_2d_error(served_np, gt, visible),
+                            pose_2d_error(served_np[:, list(FLIP_PERM)], gt, visible))
+    print(f"\nthe served answer per joint: mean and median px, share over {GROSS_PX:.0f} px and their share of "
+          f"the sum, share where the other side's joint is over {SWAP_MARGIN_PX:.0f} px closer")
+    for name, p in profile.items():
+        print(f"{name:11s} {p['mean']:6.1f} {p['median']:6.1f} {100 * p['gross']:6.1f} % "
+              f"{100 * p['gross_share_of_sum']:6.1f} % {100 * p['swap']:6.1f} %")
+    print(json.dumps({"weights": str(args.weights), "decodes": rows, "profile": profile}))
+
+
+if __name__ == "__main__":
+    main()

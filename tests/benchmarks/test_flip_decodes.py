@@ -1,0 +1,38 @@
+import numpy as np
+import pytest
+import torch
+
+from benchmarks.flip_decodes import error_profile, gaussian_prior, windowed_soft_argmax
+
+
+def test_the_window_keeps_the_top_cells_neighbourhood_only():
+    # Two equal-ish peaks on a 1 x 4 grid of 55 px cells (centres 27.5, 82.5, 137.5, 192.5): the plain
+    # soft-argmax lands between them, the window of radius 1 about the top cell (1) sees cells 0 to 2.
+    h = torch.tensor([[[[0.0, 5.0, 0.0, 4.9]]]])
+    p = torch.softmax(torch.tensor([0.0, 5.0, 0.0]), 0)
+    want = float((p * torch.tensor([27.5, 82.5, 137.5])).sum())
+    got = windowed_soft_argmax(h, 1)
+    assert float(got[0, 0, 0]) == pytest.approx(want, rel=1e-6)
+    assert float(got[0, 0, 1]) == pytest.approx(110.0)  # one row: its centre
+    assert float(windowed_soft_argmax(h, 3)[0, 0, 0]) > 120  # the whole grid again
+
+
+def test_the_prior_is_a_log_gaussian_about_each_joint_on_the_cell_centres():
+    pose = torch.tensor([[[27.5, 82.5]]])  # the centre of cell (row 1, column 0) of a 4 x 4 grid of 55 px
+    prior = gaussian_prior(pose, 55.0, 4, 4)
+    assert prior.shape == (1, 1, 4, 4)
+    assert float(prior[0, 0, 1, 0]) == 0.0
+    assert float(prior[0, 0, 1, 2]) == pytest.approx(-2.0)  # two cells (110 px) away: -(2 sigma)^2 / 2 sigma^2
+    assert float(prior[0, 0, 2, 1]) == pytest.approx(-1.0)  # one cell along each axis
+
+
+def test_error_profile_counts_the_visible_errors_of_each_joint():
+    errors = np.ones((4, 14))
+    errors[:, 0] = [10.0, 20.0, 50.0, 100.0]
+    errors[:, 5] = [30.0, np.nan, 60.0, 90.0]  # the left ankle hidden in one photo: three errors
+    swapped = np.full((4, 14), 500.0)
+    swapped[3, 0] = 5.0  # the other side's joint is 95 px closer in one photo
+    p = error_profile(errors, swapped)["r_ankle"]
+    assert p == pytest.approx({"mean": 45.0, "median": 35.0, "gross": 0.5, "gross_share_of_sum": 150.0 / 180.0,
+                               "swap": 0.25})
+    assert error_profile(errors, swapped)["l_ankle"]["mean"] == pytest.approx(60.0)
