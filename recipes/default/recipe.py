@@ -288,8 +288,9 @@ def extend(cfg: dict, root: Path, attempt: int = 1) -> dict:
     lifted with the model's own classes, and a run of ``finetune``'s settings with the other ``extend``
     fields over them (its ``seed`` plus one per earlier round too: augmentation is drawn from (seed, epoch,
     sample id) and the lifted photos keep their ids, so one seed would replay the same augmented copies
-    every round; a new warm-up and cosine decay; ``context_blocks`` and ``backbone_blocks`` grow the
-    network a context path and residual blocks the first time they appear, and more blocks when raised).
+    every round; a new warm-up and cosine decay; ``context_blocks``, ``backbone_blocks`` and
+    ``global_context`` grow the network a context path, residual blocks and the 2D branch's view of the
+    embedding the first time they appear, and more blocks when raised).
     The run is exported with its weights and measured on the held-out photos with the mean pose beside
     it; it replaces models/default when its 13-joint top-1 error is below the shipped card's, and its
     card's ``reproduce`` is the old one plus this step, at the commit it ran (the config of the next round

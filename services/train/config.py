@@ -41,6 +41,9 @@ class Settings(BaseSettings):
     backbone_blocks: int = Field(0, ge=0, le=4, description="residual blocks after each tapped backbone layer "
                                  "(0: none); --init-from a checkpoint with fewer (or none) appends the rest, each "
                                  "starting as the identity")
+    global_context: int = Field(0, ge=0, le=1, description="hybrid head: 1 lets the 2D branch read the backbone's "
+                                "embedding (a linear map of it added at every cell); --init-from a checkpoint "
+                                "without it grows it, starting at zero")
     kmeans_batch_size: int = Field(4096, ge=16)
 
     # Optimisation.
@@ -91,6 +94,7 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _context_needs_the_hybrid_head(self) -> "Settings":
-        if self.context_blocks and self.head != "hybrid":
-            raise ValueError(f"context_blocks belong to the hybrid head's 2D branch, not to a {self.head!r} head")
+        for part in ("context_blocks", "global_context"):
+            if getattr(self, part) and self.head != "hybrid":
+                raise ValueError(f"{part} belongs to the hybrid head's 2D branch, not to a {self.head!r} head")
         return self

@@ -270,7 +270,7 @@ def load_init(settings: Settings) -> dict:
 
     The run takes its weights, classes (so K too) and mean pose; optimiser,
     schedule and step start afresh. Each of its grown parts (``GROWABLE``:
-    context path, backbone blocks) is the run's, or none: a run may add one to
+    context path, backbone blocks, global context) is the run's, or none: a run may add one to
     a network without (``init_weights``), not reshape one; the backbone blocks
     may also be fewer than the run's (``APPENDABLE``: the run appends the rest).
     """

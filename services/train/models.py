@@ -43,6 +43,13 @@ Heads (``head``):
   whole leg, left from right) at a fraction of the cost at 28 x 28, and since
   it starts as an exact zero, a trained branch can grow it and carry on from
   where it was (``fit``'s ``init_from``).
+  ``global_context`` = 1 lets the branch read the backbone's embedding (the
+  vector the class logits come from, which knows the whole body's pose and
+  which way it faces): a linear map of it, added to every cell before the
+  two 3x3 convolutions, its weights starting at zero like the context path's
+  output, so a trained branch can grow it too. A wrist's heatmap cell sees a
+  patch; whether the person faces the camera, and so which wrist is the
+  left, is a question about the whole image.
   Why: a class mean is a coarse answer (the nearest of K=1000 classes lies
   27.5 px from a held-out LSPET pose on average), while the branch learns
   the 2D pose from the real photos' own annotations.
@@ -100,7 +107,7 @@ JOINT_BRANCH_WIDTH = 64
 CONTEXT_DILATIONS = (1, 2, 4)
 #: The parts a run may grow onto a network without them (``fit``'s ``init_from``): the setting that
 #: sizes each (a count; 0: none) and its state-dict prefix.
-GROWABLE = {"context_blocks": "joints.context.", "backbone_blocks": "blocks."}
+GROWABLE = {"context_blocks": "joints.context.", "backbone_blocks": "blocks.", "global_context": "joints.embedding."}
 #: The growable parts a run may also lengthen: a new residual block goes after those there, at its
 #: identity start. (The context path may not: its zero-start output convolution comes last.)
 APPENDABLE = ("backbone_blocks",)
@@ -214,14 +221,21 @@ FLIP_SHIFT_PX = (-0.5, 0.0)
 class JointBranch(nn.Module):
     """The hybrid head's 2D branch (module docstring).
 
-    forward(list of three backbone maps (B, C_i, h_i, w_i), shallow first) ->
+    forward(list of three backbone maps (B, C_i, h_i, w_i), shallow first, and with
+    ``embedding`` > 0 the backbone's embedding (B, embedding)) ->
     (B, 14, h_0, w_0) heatmap scores (logits) at the shallowest map's grid;
     ``soft_argmax`` of them is the 2D pose, (B, 14, 2) px in the 220 box.
     """
 
-    def __init__(self, channels: tuple[int, ...], width: int = JOINT_BRANCH_WIDTH, context_blocks: int = 0) -> None:
+    def __init__(self, channels: tuple[int, ...], width: int = JOINT_BRANCH_WIDTH, context_blocks: int = 0,
+                 embedding: int = 0) -> None:
         super().__init__()
         self.laterals = nn.ModuleList(nn.Conv2d(c, width, 1) for c in channels)
+        self.embedding = None
+        if embedding > 0:
+            self.embedding = nn.Linear(embedding, width)
+            nn.init.zeros_(self.embedding.weight)
+            nn.init.zeros_(self.embedding.bias)
         self.context = None
         if context_blocks > 0:
             out = nn.Conv2d(width, width, 1)
@@ -233,7 +247,7 @@ class JointBranch(nn.Module):
         self.mix = nn.Sequential(_conv_bn(width, width), _conv_bn(width, width))
         self.heatmaps = nn.Conv2d(width, NUM_JOINTS, 1)
 
-    def forward(self, maps: list[torch.Tensor]) -> torch.Tensor:
+    def forward(self, maps: list[torch.Tensor], embedding: torch.Tensor | None = None) -> torch.Tensor:
         def resize(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
             return nn.functional.interpolate(x, size=like.shape[-2:], mode="bilinear", align_corners=False)
 
@@ -241,6 +255,8 @@ class JointBranch(nn.Module):
         x = shallow + resize(middle, shallow) + resize(deep, shallow)
         if self.context is not None:
             x = x + resize(self.context(middle + resize(deep, middle)), shallow)
+        if self.embedding is not None:
+            x = x + self.embedding(embedding)[:, :, None, None]
         return self.heatmaps(self.mix(x))
 
 
@@ -259,14 +275,15 @@ class PoseNet(nn.Module):
     """
 
     def __init__(self, arch: str, head: str, num_classes: int, context_blocks: int = 0,
-                 backbone_blocks: int = 0) -> None:
+                 backbone_blocks: int = 0, global_context: int = 0) -> None:
         super().__init__()
         if arch not in ARCHS:
             raise ValueError(f"unknown architecture {arch!r}; choose one of {ARCHS}")
         if head not in HEADS:
             raise ValueError(f"unknown head {head!r}; choose one of {HEADS}")
-        if context_blocks and head != "hybrid":
-            raise ValueError(f"context blocks belong to the hybrid head's 2D branch, not to a {head!r} head")
+        if (context_blocks or global_context) and head != "hybrid":
+            raise ValueError(f"the context path and the global context belong to the hybrid head's 2D branch, "
+                             f"not to a {head!r} head")
         self.arch, self.head_type, self.num_classes = arch, head, num_classes
         self.normalise = Normalise()
         self.features, width = _alexnet_features() if arch == "alexnet" else _compact_features()
@@ -274,8 +291,8 @@ class PoseNet(nn.Module):
         self.blocks = nn.ModuleDict({str(i): nn.Sequential(*(Residual(c) for _ in range(backbone_blocks)))
                                      for i, c in TAPS[arch]} if backbone_blocks else {})
         self.taps = tuple(i for i, _ in TAPS[arch]) if head == "hybrid" else ()
-        self.joints = JointBranch(tuple(c for _, c in TAPS[arch]), context_blocks=context_blocks) \
-            if head == "hybrid" else None
+        self.joints = JointBranch(tuple(c for _, c in TAPS[arch]), context_blocks=context_blocks,
+                                  embedding=width if global_context else 0) if head == "hybrid" else None
 
     def forward(self, image: torch.Tensor, heatmaps: bool = False
                 ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor | None]:
@@ -287,7 +304,7 @@ class PoseNet(nn.Module):
                 x = self.blocks[str(i)](x)
             if i in self.taps:
                 maps.append(x)
-        heads = self.output(x), None if self.joints is None else self.joints(maps)
+        heads = self.output(x), None if self.joints is None else self.joints(maps, x)
         return heads if heatmaps else join_heads(*heads)
 
 
@@ -304,7 +321,7 @@ def split_hybrid(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def build_model(arch: str, head: str = "classifier", num_classes: int = 5000, context_blocks: int = 0,
-                backbone_blocks: int = 0) -> PoseNet:
+                backbone_blocks: int = 0, global_context: int = 0) -> PoseNet:
     """The one constructor of every model (see the module docstring).
 
     ``compact`` keeps its convolution weights channels-last: oneDNN's CPU
@@ -313,7 +330,7 @@ def build_model(arch: str, head: str = "classifier", num_classes: int = 5000, co
     normalisation it trained slower channels-last. The layout changes no value
     beyond float rounding, and checkpoints load into either layout.
     """
-    net = PoseNet(arch, head, num_classes, context_blocks, backbone_blocks)
+    net = PoseNet(arch, head, num_classes, context_blocks, backbone_blocks, global_context)
     return net.to(memory_format=torch.channels_last) if arch == "compact" else net
 
 

@@ -197,6 +197,7 @@ def test_extend_trains_the_shipped_model_further_and_ships_it_only_when_better(t
     assert tune["pose_2d_weight"] == cfg["finetune"]["pose_2d_weight"]
     assert tune["context_blocks"] == cfg["extend"]["context_blocks"] > 0  # grown onto the shipped network
     assert tune["backbone_blocks"] == cfg["extend"]["backbone_blocks"] > 0
+    assert tune["global_context"] == cfg["extend"]["global_context"] == 1
     assert tune["shift_jitter"] == cfg["extend"]["shift_jitter"] > 0
     # New augmentation draws each round: the lifted photos keep their sample ids from round to round.
     assert tune["seed"] == cfg["extend"]["seed"] + offset

@@ -56,6 +56,30 @@ def test_a_context_path_starts_at_zero_and_then_changes_the_2d_pose():
     assert moved[:, :9].abs().max() == 0 and moved[:, 9:].abs().max() > 1e-3
 
 
+@pytest.mark.parametrize("arch", ["compact", "alexnet"])
+def test_the_global_context_starts_at_zero_and_adds_a_linear_map_of_the_embedding_at_every_cell(arch):
+    torch.manual_seed(0)
+    plain = models.build_model(arch, "hybrid", 9).eval()
+    grown = models.build_model(arch, "hybrid", 9, global_context=1).eval()
+    missing, unexpected = grown.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and sorted(missing) == [models.GROWABLE["global_context"] + p for p in ("bias", "weight")]
+    width = plain.output.in_features  # the embedding the logits come from: 256 (compact), 4096 (alexnet)
+    n_extra = sum(p.numel() for p in grown.parameters()) - sum(p.numel() for p in plain.parameters())
+    assert n_extra == width * models.JOINT_BRANCH_WIDTH + models.JOINT_BRANCH_WIDTH
+    x = torch.rand(2, 3, 220, 220) * 255
+    with torch.no_grad():
+        torch.testing.assert_close(grown(x), plain(x), rtol=0, atol=0)
+        # Known answer: a bias alone (weights still zero) is the same for every image and cell, so it
+        # equals the plain branch with that bias added to its mixing input, i.e. to the first lateral's bias.
+        torch.nn.init.normal_(grown.joints.embedding.bias, std=1.0)
+        plain.joints.laterals[0].bias += grown.joints.embedding.bias
+        torch.testing.assert_close(grown(x), plain(x), rtol=1e-5, atol=1e-4)
+        torch.nn.init.normal_(grown.joints.embedding.weight, std=1.0)
+        moved = grown(x) - plain(x)
+    # The logits stay; the 2D pose now depends on the embedding.
+    assert moved[:, :9].abs().max() == 0 and moved[:, 9:].abs().max() > 1e-3
+
+
 @pytest.mark.parametrize("arch,head", [("compact", "hybrid"), ("compact", "regressor"), ("alexnet", "classifier")])
 def test_backbone_blocks_start_as_the_identity_and_then_change_every_output(arch, head):
     torch.manual_seed(0)
@@ -119,6 +143,8 @@ def test_unknown_architecture_or_head_is_refused():
         models.build_model("compact", "ranker", 3)
     with pytest.raises(ValueError, match="hybrid"):
         models.build_model("compact", "classifier", 3, context_blocks=1)
+    with pytest.raises(ValueError, match="hybrid"):
+        models.build_model("compact", "regressor", 3, global_context=1)
 
 
 def test_export_graph_sorts_scores_and_gathers_class_means():
