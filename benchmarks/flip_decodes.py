@@ -30,12 +30,11 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as a script: make the repo's packages importable
     sys.path.insert(0, str(REPO))
 
-from services.train.evaluate import crop_pool_entry  # noqa: E402
+from services.train.evaluate import crop_pool_entries  # noqa: E402
 from services.train.fit import graph_from_checkpoint, load_checkpoint  # noqa: E402
 from services.train.models import (FLIP_SHIFT_PX, cell_centres, soft_argmax,  # noqa: E402
                                    unmirror_heatmaps)
 from shared.camera import CROP_SIZE  # noqa: E402
-from shared.errors import InvalidInputError  # noqa: E402
 from shared.metrics import group_errors, pose_2d_error  # noqa: E402
 from shared.skeleton import FLIP_PERM, JOINTS  # noqa: E402
 from shared.sources import load_pool, mirror_pose, read_id_list  # noqa: E402
@@ -85,18 +84,8 @@ def error_profile(errors: np.ndarray, swapped: np.ndarray) -> dict[str, dict[str
 def held_out_crops(lsp: Path, ids: set[str]) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
     """(images (N, 3, 220, 220) float32 RGB, pose_2d (N, 14, 2) px, visible (N, 14)) of the held-out photos."""
     pool = load_pool([("lsp", lsp)], mirror=False)
-    crops, poses, visible = [], [], []
-    for i, pid in enumerate(pool.ids):
-        if pid not in ids:
-            continue
-        try:
-            crop, pose = crop_pool_entry(pool, i)
-        except InvalidInputError:
-            continue
-        crops.append(crop[:, :, ::-1].transpose(2, 0, 1))
-        poses.append(pose)
-        visible.append(pool.visible[i])
-    return torch.from_numpy(np.stack(crops).astype(np.float32)), np.stack(poses), np.stack(visible)
+    images, poses, visible, _ = crop_pool_entries(pool, [i for i, pid in enumerate(pool.ids) if pid in ids])
+    return torch.from_numpy(images), poses, visible
 
 
 @torch.no_grad()

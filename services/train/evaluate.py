@@ -28,7 +28,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from shared.camera import apply_affine, box_to_crop_affine, crop_to_box, normalisation_box
+from shared.camera import CROP_SIZE, apply_affine, box_to_crop_affine, crop_to_box, normalisation_box
 from shared.errors import DataSourceError, InvalidInputError, ShapeError
 from shared.metrics import best_of_k, group_errors, mpjpe, pa_mpjpe, pose_2d_error
 from shared.modelcard import MAX_TOP_K, ONNX_NAME, OUTPUT_NAMES, WEIGHTS_NAME, load_model_card
@@ -307,6 +307,28 @@ def crop_pool_entry(pool: Pool, i: int) -> tuple[np.ndarray, np.ndarray]:
     return crop_to_box(image, *box), apply_affine(pool.poses[i], box_to_crop_affine(*box)).astype(np.float32)
 
 
+def crop_pool_entries(pool: Pool, entries: Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """The network inputs and ground truth of pool entries (``crop_pool_entry``), skipping those it refuses.
+
+    Returns (images (N, 3, 220, 220) float32 RGB 0..255, pose_2d (N, 14, 2) px in
+    the crops, visible (N, 14) bool, the number of entries skipped for too few
+    visible joints); N = len(entries) - skipped.
+    """
+    crops, gts, vis = [], [], []
+    for i in entries:
+        try:
+            crop, gt = crop_pool_entry(pool, i)
+        except InvalidInputError:
+            continue
+        crops.append(crop[:, :, ::-1].transpose(2, 0, 1))
+        gts.append(gt)
+        vis.append(pool.visible[i])
+    if not crops:
+        return (np.zeros((0, 3, CROP_SIZE, CROP_SIZE), np.float32), np.zeros((0, NUM_JOINTS, 2), np.float32),
+                np.zeros((0, NUM_JOINTS), bool), len(entries))
+    return np.stack(crops).astype(np.float32), np.stack(gts), np.stack(vis), len(entries) - len(crops)
+
+
 def evaluate_pool(predictor: Predictor, pool: Pool, include_ids: set[str] | None = None, batch_size: int = 32,
                   k: int | None = None) -> dict:
     """Evaluate 2D errors on a real annotated image set (e.g. LSP), one crop per entry."""
@@ -319,18 +341,10 @@ def evaluate_pool(predictor: Predictor, pool: Pool, include_ids: set[str] | None
     ev = Evaluation(k)
     skipped = 0
     for start in range(0, len(chosen), batch_size):
-        crops, gts, vis = [], [], []
-        for i in chosen[start:start + batch_size]:
-            try:
-                crop, gt = crop_pool_entry(pool, i)
-            except InvalidInputError:
-                skipped += 1
-                continue
-            crops.append(crop[:, :, ::-1].transpose(2, 0, 1))
-            gts.append(gt)
-            vis.append(pool.visible[i])
-        if crops:
-            ev.add(predictor.predict(np.stack(crops).astype(np.float32)), np.stack(gts), np.stack(vis))
+        images, gts, vis, missed = crop_pool_entries(pool, chosen[start:start + batch_size])
+        skipped += missed
+        if len(images):
+            ev.add(predictor.predict(images), gts, vis)
     summary = ev.summary()
     summary["skipped"] = {"too_few_visible_joints": skipped}
     return summary

@@ -105,6 +105,19 @@ def test_pool_crops_map_the_ground_truth_into_the_220_frame():
         assert crop[v, u].max() > 60  # the drawn joint is where the mapped ground truth says
 
 
+def test_pool_entries_become_rgb_network_inputs_and_the_refused_ones_are_counted():
+    pool, crop_pose = _pool()
+    pool.visible[1, 1:] = False  # one visible joint: no box
+    images, gts, vis, skipped = evaluate.crop_pool_entries(pool, [0, 1])
+    assert images.shape == (1, 3, 220, 220) and images.dtype == np.float32 and skipped == 1
+    crop, gt = evaluate.crop_pool_entry(pool, 0)
+    np.testing.assert_array_equal(images[0], crop[:, :, ::-1].transpose(2, 0, 1))  # BGR -> RGB, channels first
+    np.testing.assert_array_equal(gts[0], gt)
+    assert vis.tolist() == [pool.visible[0].tolist()]
+    images, gts, vis, skipped = evaluate.crop_pool_entries(pool, [1])
+    assert (images.shape, gts.shape, vis.shape, skipped) == ((0, 3, 220, 220), (0, 14, 2), (0, 14), 1)
+
+
 def test_pool_evaluation_with_include_ids():
     pool, crop_pose = _pool()
     exact = evaluate.MeanPosePredictor(crop_pose, np.zeros((14, 3)))
