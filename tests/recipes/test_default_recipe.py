@@ -274,7 +274,7 @@ def test_a_parked_round_continues_in_another_checkout_to_the_uninterrupted_runs_
         return batch_loss(*args, **kwargs)
 
     monkeypatch.setattr(fit_module, "batch_loss", terminated_at_step_3)
-    handler = signal.getsignal(signal.SIGTERM)  # SIG_DFL, or what an earlier test's in-process worker left
+    handler = signal.getsignal(signal.SIGTERM)  # whatever the test process has
     cut = fit(settings(round_dir(tmp_path / "a")))
     monkeypatch.setattr(fit_module, "batch_loss", batch_loss)
     assert cut.stopped and cut.step == load_checkpoint(cut.checkpoint)["step"] == 3

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
 from collections.abc import Callable
 from pathlib import Path
 
@@ -15,6 +14,7 @@ from services.synth import jobs
 from services.synth.config import Settings, get_settings
 from services.synth.worker import build_worker
 from tests.services.synth.support import SYNTH_FIXTURE
+from tests.support import burst
 
 
 @pytest.fixture
@@ -65,12 +65,4 @@ def work(settings, conn) -> Callable[[], bool]:
 
     The worker (and the chunks it runs) read the Settings current at the call.
     """
-    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def run() -> bool:
-        try:
-            return build_worker(get_settings(), conn).work(burst=True, logging_level="WARNING")
-        finally:
-            for s, h in handlers.items():  # the worker installs its own; give pytest its own back
-                signal.signal(s, h)
-    return run
+    return lambda: burst(build_worker(get_settings(), conn))

@@ -5,7 +5,7 @@ from rq import Queue, SimpleWorker
 
 from services.train import jobs
 from shared.modelcard import load_model_card
-from tests.support import REPO
+from tests.support import REPO, burst
 
 
 def test_fit_then_export_as_jobs_on_the_train_queue(redis_url, toy_shards, tmp_path):
@@ -17,7 +17,7 @@ def test_fit_then_export_as_jobs_on_the_train_queue(redis_url, toy_shards, tmp_p
                         job_timeout=600)
     export = queue.enqueue(jobs.export_job, checkpoint=run, out_dir=str(tmp_path / "model"), depends_on=fit)
     bad = queue.enqueue(jobs.fit_job, shards=[str(tmp_path / "absent")], run_dir=str(tmp_path / "r2"))
-    SimpleWorker([queue], connection=conn).work(burst=True, logging_level="WARNING")
+    burst(SimpleWorker([queue], connection=conn))
 
     assert fit.get_status(refresh=True) == "finished", fit.latest_result().exc_string
     assert fit.return_value()["step"] == 2
@@ -33,7 +33,7 @@ def test_an_eval_job_takes_its_paths_as_strings(redis_url, toy_shards, tmp_path)
     sample = REPO / "data" / "sample" / "lspet-sample"
     job = queue.enqueue(jobs.eval_job, baseline=True, baseline_shards=[str(toy_shards)], lsp=str(sample),
                         out=str(tmp_path / "eval.json"))
-    SimpleWorker([queue], connection=conn).work(burst=True, logging_level="WARNING")
+    burst(SimpleWorker([queue], connection=conn))
 
     assert job.get_status(refresh=True) == "finished", job.latest_result().exc_string
     assert list(job.return_value()["results"]) == ["lsp:lspet-sample/mean-pose"]
