@@ -1,4 +1,4 @@
-"""Pose error metrics: MPJPE, PA-MPJPE, visibility-masked 2D error, groups, best-of-k.
+"""Pose error metrics: MPJPE, PA-MPJPE, visibility-masked 2D error, groups, best-of-k, side swaps.
 
 Pure numpy, arrays in and arrays out. Conventions (DESIGN.md):
 - 3D errors are in millimetres, 2D errors in pixels of the 220x220
@@ -17,7 +17,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from shared.errors import ShapeError
-from shared.skeleton import EVAL_JOINTS, JOINT_GROUPS, NUM_JOINTS
+from shared.skeleton import EVAL_JOINTS, JOINT_GROUPS, NUM_JOINTS, SIDE_GROUPS, swap_sides
 
 
 def _check_pair(pred: np.ndarray, gt: np.ndarray, dim: int) -> None:
@@ -96,6 +96,25 @@ def pose_2d_error(pred: np.ndarray, gt: np.ndarray, visible: np.ndarray) -> np.n
     if visible.shape != gt.shape[:-1]:
         raise ShapeError("visible", gt.shape[:-1], visible.shape)
     return np.where(visible, joint_distances(pred, gt), np.nan)
+
+
+def side_swap_gain(pred: np.ndarray, gt: np.ndarray, visible: np.ndarray, group: str) -> np.ndarray:
+    """How much closer an answer lies to the annotation with one limb group's sides swapped.
+
+    pred, gt: (N, 14, 2) px; visible: (N, 14) bool; group: a ``SIDE_GROUPS``
+    name. Over the group's joints visible on both sides: the mean error
+    against the annotation minus the mean error against it swapped
+    (``swap_sides``). Returns (N,) px; positive where the swap fits better, 0
+    where no joint of the group is visible on both sides.
+    """
+    _check_pair(pred, gt, 2)
+    visible = np.asarray(visible, bool)
+    both = visible & swap_sides(visible, group, axis=-1)
+    joints = list(SIDE_GROUPS[group])
+    n = both[:, joints].sum(axis=1)
+    as_given = np.where(both, joint_distances(pred, gt), 0.0)[:, joints].sum(axis=1)
+    swapped = np.where(both, joint_distances(pred, swap_sides(gt, group)), 0.0)[:, joints].sum(axis=1)
+    return np.where(n > 0, (as_given - swapped) / np.maximum(n, 1), 0.0)
 
 
 def mean_visible_error(errors: np.ndarray, joints: Sequence[int] = EVAL_JOINTS) -> float:

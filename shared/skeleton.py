@@ -44,6 +44,15 @@ FLIP_PERM: np.ndarray = np.array(
     dtype=np.intp,
 )
 
+#: The two limb groups whose sides an annotation can swap as a whole (crowd annotators' usual slip), each
+#: with its right joints first; ``swap_sides`` exchanges a group's right and left labels.
+SIDE_GROUPS: dict[str, tuple[int, ...]] = {
+    group: tuple(JOINT_INDEX[n] for n in names) for group, names in (
+        ("legs", ("r_ankle", "r_knee", "r_hip", "l_hip", "l_knee", "l_ankle")),
+        ("arms", ("r_wrist", "r_elbow", "r_shoulder", "l_shoulder", "l_elbow", "l_wrist")),
+    )
+}
+
 TORSO_JOINTS: tuple[int, ...] = tuple(JOINT_INDEX[n] for n in ("r_hip", "l_hip", "r_shoulder", "l_shoulder"))
 
 #: The 13 joints the paper evaluates on (all but the neck).
@@ -121,6 +130,20 @@ def flip_joints(values: np.ndarray, axis: int = -2) -> np.ndarray:
     """
     assert values.shape[axis] == NUM_JOINTS, values.shape
     return np.take(values, FLIP_PERM, axis=axis)
+
+
+def swap_sides(values: np.ndarray, group: str, axis: int = -2) -> np.ndarray:
+    """Per-joint values with the right and left labels of one ``SIDE_GROUPS`` group exchanged.
+
+    values: an array whose ``axis`` has length 14 ((N, 14, 2) poses, (N, 14)
+    visibility with axis=-1); the other joints keep theirs. Only labels move,
+    as in ``flip_joints``. Returns a new array; KeyError for an unknown group.
+    """
+    assert values.shape[axis] == NUM_JOINTS, values.shape
+    perm = np.arange(NUM_JOINTS)
+    joints = list(SIDE_GROUPS[group])
+    perm[joints] = FLIP_PERM[joints]
+    return np.take(values, perm, axis=axis)
 
 
 def mirror_pose_3d(poses: np.ndarray) -> np.ndarray:

@@ -110,13 +110,15 @@ def fit(cfg: dict, root: Path, run_dir: Path | None = None, overrides: dict | No
     run(cmd)
 
 
-def lift(cfg: dict, root: Path, base: Path | None = None, classes: Path | None = None) -> None:
+def lift(cfg: dict, root: Path, base: Path | None = None, classes: Path | None = None,
+         fix_sides_px: float | None = None) -> None:
     """The pool photos labelled with the classes of ``classes`` (default BASE/train), in BASE/lifted
-    (BASE: default ROOT)."""
+    (BASE: default ROOT); with ``fix_sides_px``, their sides corrected by models/default's answers."""
     base, data = base or root, (REPO / cfg["data"]).resolve()
+    fix = ["--fix-sides", str(MODEL_DIR), "--fix-sides-px", str(fix_sides_px)] if fix_sides_px else []
     run([sys.executable, "-m", "services.train", "lift", "--images", *with_data(cfg["synthesis"]["images"], data),
          "--classes", str(classes or base / "train"), "--exclude-ids", str(REPO / cfg["synthesis"]["exclude_ids"]),
-         "--shard-size", str(cfg["lift"]["shard_size"]), "--out", str(base / "lifted")])
+         "--shard-size", str(cfg["lift"]["shard_size"]), *fix, "--out", str(base / "lifted")])
 
 
 def finetune(cfg: dict, root: Path, base: Path | None = None, overrides: dict | None = None) -> None:
@@ -290,7 +292,9 @@ def extend(cfg: dict, root: Path, attempt: int = 1) -> dict:
     sample id) and the lifted photos keep their ids, so one seed would replay the same augmented copies
     every round; a new warm-up and cosine decay; ``context_blocks``, ``backbone_blocks`` and
     ``global_context`` grow the network a context path, residual blocks and the 2D branch's view of the
-    embedding the first time they appear, and more blocks when raised).
+    embedding the first time they appear, and more blocks when raised; ``fix_sides_px``: the lift swaps the
+    legs' or arms' sides of the pool annotations that the starting model's answers find swapped by over that
+    many px, ``services.train.lift``).
     The run is exported with its weights and measured on the held-out photos with the mean pose beside
     it; it replaces models/default when its 13-joint top-1 error is below the shipped card's, and its
     card's ``reproduce`` is the old one plus this step, at the commit it ran (the config of the next round
@@ -307,7 +311,7 @@ def extend(cfg: dict, root: Path, attempt: int = 1) -> dict:
     offset = rounds + (attempt - 1) * ATTEMPT_SEED_STRIDE
     images = more.pop("synthesis")
     synth(cfg, root, base / "shards", {**images, "seed": images["seed"] + offset})
-    lift(cfg, root, base, classes=weights)
+    lift(cfg, root, base, classes=weights, fix_sides_px=more.pop("fix_sides_px", None))
     carried = CARRY_DIR / base.name
     if carried.is_dir() and not (base / "finetune" / RUN_FILES[0]).exists():
         unpark(carried, base)

@@ -89,6 +89,10 @@ def build_parser() -> argparse.ArgumentParser:
     p_lift.add_argument("--out", type=Path, required=True, help="shard folder to write")
     p_lift.add_argument("--exclude-ids", type=Path, help="JSON list of ids to leave out (held-out photos)")
     p_lift.add_argument("--shard-size", type=int, default=500, help="samples per shard")
+    p_lift.add_argument("--fix-sides", type=Path, metavar="MODEL_DIR",
+                        help="a model folder whose answers decide which annotations' legs or arms to swap")
+    p_lift.add_argument("--fix-sides-px", type=float, default=20.0,
+                        help="swap a group when the swapped annotation is this much closer to the answer (px)")
     return parser
 
 
@@ -141,7 +145,8 @@ def _run(name: str, args: dict, command: str) -> int:
     if name == "lift":
         from services.train.lift import lift
 
-        manifest = lift(args["images"], args["classes"], args["out"], args["exclude_ids"], args["shard_size"])
+        manifest = lift(args["images"], args["classes"], args["out"], args["exclude_ids"], args["shard_size"],
+                        args["fix_sides"], args["fix_sides_px"])
         print(json.dumps(manifest["counts"], default=str))
         return 0
     from services.train.evaluate import read_metrics

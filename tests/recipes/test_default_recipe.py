@@ -33,6 +33,7 @@ def test_finetune_starts_from_fit_on_lifted_photos_and_some_synthetic_shards(tmp
     fit_args, lift_args, tune_args = (vars(build_parser().parse_args(c)) for c in commands)
     assert fit_args["shards"] == [tmp_path / "shards"] and fit_args["roll_prob"] == cfg["fit"]["roll_prob"]
     assert lift_args["classes"] == tmp_path / "train" and lift_args["exclude_ids"].name == "val_ids.json"
+    assert lift_args["fix_sides"] is None  # the recipe's stage 2 lifts the annotations as they are
     n = cfg["finetune"]["synthetic_shards"]
     assert tune_args["init_from"] == tmp_path / "train"
     assert tune_args["shards"] == [tmp_path / "lifted"] + [tmp_path / "shards" / f"shard-{i:05d}.tar" for i in range(n)]
@@ -191,6 +192,9 @@ def test_extend_trains_the_shipped_model_further_and_ships_it_only_when_better(t
     assert synth_args["num_poses"] == cfg["extend"]["synthesis"]["num_poses"]
     assert synth_args["seed"] == cfg["extend"]["synthesis"]["seed"] + offset != cfg["synthesis"]["seed"]  # new images
     assert lifted["classes"] == model_dir / "weights.pt" and lifted["out"] == base / "lifted"
+    # The starting model's answers correct the pool's swapped sides; fit is not given the lift's field.
+    assert lifted["fix_sides"] == model_dir and lifted["fix_sides_px"] == cfg["extend"]["fix_sides_px"] > 0
+    assert "fix_sides_px" not in tune
     assert tune["init_from"] == model_dir / "weights.pt" and tune["shards"] == [base / "lifted", base / "shards"]
     assert tune["run_dir"] == base / "finetune" and tune["lr"] == cfg["extend"]["lr"]
     assert tune["max_steps"] == tune["decay_steps"] == cfg["extend"]["max_steps"]

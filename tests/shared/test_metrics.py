@@ -74,6 +74,33 @@ def test_pose_2d_error_by_hand_with_visibility_mask():
     assert np.isnan(groups["head"]) and groups["all"] == pytest.approx(15.0 / 12)
 
 
+def test_side_swap_gain_by_hand():
+    r_ankle, l_ankle, r_knee, l_knee = (JOINT_INDEX[n] for n in ("r_ankle", "l_ankle", "r_knee", "l_knee"))
+    gt = np.zeros((3, 14, 2))
+    gt[:, r_ankle], gt[:, l_ankle] = (0.0, 0.0), (30.0, 40.0)  # the ankles 50 px apart
+    pred = gt.copy()
+    pred[0, [r_ankle, l_ankle]] = gt[0, [l_ankle, r_ankle]]  # sample 0 answers the ankles swapped
+    pred[1, r_ankle] = (3.0, 4.0)  # sample 1: right, 5 px off
+    visible = np.ones((3, 14), bool)
+    visible[2, l_knee] = visible[2, l_ankle] = False  # sample 2: no left leg joint to swap with
+    pred[2, r_ankle] = (30.0, 40.0)
+    gain = metrics.side_swap_gain(pred, gt, visible, "legs")
+    # Sample 0 over the 6 leg joints: as given, both ankles 50 px off; swapped, none: (100 - 0) / 6.
+    # Sample 1: as given 5 px; swapped, r_ankle is |(3, 4) - (30, 40)| = 45 px and l_ankle 50: (5 - 95) / 6.
+    np.testing.assert_allclose(gain, [100 / 6, (5 - 95) / 6, 0.0])
+    # Its brute-force reference: the visible pairs only, by loops.
+    rng = np.random.default_rng(0)
+    pred, gt = rng.normal(0, 30, (20, 14, 2)), rng.normal(0, 30, (20, 14, 2))
+    visible = rng.random((20, 14)) < 0.7
+    legs = [JOINT_INDEX[n] for n in ("r_ankle", "r_knee", "r_hip", "l_hip", "l_knee", "l_ankle")]
+    other = {j: legs[5 - k] for k, j in enumerate(legs)}
+    for n, got in enumerate(metrics.side_swap_gain(pred, gt, visible, "legs")):
+        pairs = [j for j in legs if visible[n, j] and visible[n, other[j]]]
+        want = (np.mean([np.linalg.norm(pred[n, j] - gt[n, j]) - np.linalg.norm(pred[n, j] - gt[n, other[j]])
+                         for j in pairs]) if pairs else 0.0)
+        assert got == pytest.approx(want)
+
+
 def test_best_of_k_picks_the_smallest_in_the_first_k():
     per_hyp = np.array([[3.0, 1.0, 0.5], [np.nan, 2.0, 9.0], [1.0, 2.0, 0.1]])
     np.testing.assert_array_equal(metrics.best_of_k(per_hyp), [2, 1, 2])

@@ -43,6 +43,22 @@ def test_flip_perm_swaps_sides_and_is_an_involution():
     assert np.array_equal(sk.FLIP_PERM[sk.FLIP_PERM], np.arange(sk.NUM_JOINTS))
 
 
+def test_swap_sides_exchanges_one_group_only():
+    vis = np.arange(14)[None].repeat(2, 0)
+    legs = sk.swap_sides(vis, "legs", axis=-1)[0]
+    assert [sk.JOINTS[j] for j in legs[:6]] == ["l_ankle", "l_knee", "l_hip", "r_hip", "r_knee", "r_ankle"]
+    np.testing.assert_array_equal(legs[6:], np.arange(6, 14))  # arms, neck and head keep their labels
+    arms = sk.swap_sides(vis, "arms", axis=-1)[1]
+    assert sk.JOINTS[arms[sk.JOINT_INDEX["r_wrist"]]] == "l_wrist"
+    np.testing.assert_array_equal(arms[:6], np.arange(6))
+    poses = np.arange(14 * 2).reshape(14, 2)
+    both = sk.swap_sides(sk.swap_sides(poses, "legs"), "arms")
+    np.testing.assert_array_equal(both, sk.flip_joints(poses))  # both groups swapped: the whole flip
+    np.testing.assert_array_equal(sk.swap_sides(sk.swap_sides(poses, "legs"), "legs"), poses)
+    with pytest.raises(KeyError):
+        sk.swap_sides(poses, "wings")
+
+
 def test_flip_joints_on_poses_and_visibility():
     poses = np.arange(2 * 14 * 2).reshape(2, 14, 2)
     vis = np.arange(14)[None].repeat(2, 0)

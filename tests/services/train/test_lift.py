@@ -104,3 +104,41 @@ def test_lift_reads_the_classes_of_a_checkpoint_file_like_those_of_its_run(train
     labels = [[label["lifted"]["class"] for _, _, label in iter_shard(s)] for s in list_shards(tmp_path / "a")]
     assert labels == [[label["lifted"]["class"] for _, _, label in iter_shard(s)] for s in list_shards(tmp_path / "b")]
     assert a["counts"] == b["counts"]
+
+
+def test_lift_fix_sides_swaps_the_groups_the_model_answers_swapped(trained_run, tmp_path):
+    from services.train.evaluate import OnnxPredictor, crop_pool_entries
+    from services.train.export import export_model
+    from shared.metrics import side_swap_gain
+    from shared.skeleton import SIDE_GROUPS, swap_sides
+
+    run_dir, model = trained_run[1].run_dir, tmp_path / "model"
+    export_model(trained_run[0].checkpoint, model)
+    pool = load_pool([("lsp", SAMPLE)], mirror=False)
+    entries = lift.usable_entries(pool)
+    images, gts, vis, _ = crop_pool_entries(pool, entries)
+    answer = OnnxPredictor(model).predict(images)["poses_2d"][:, 0]
+    gains = {g: side_swap_gain(answer, gts, vis, g) for g in SIDE_GROUPS}
+    ranked = np.sort(np.concatenate(list(gains.values())))
+    ranked = ranked[ranked > 0]
+    mid = len(ranked) // 2
+    margin = float(ranked[mid - 1] + ranked[mid]) / 2  # halfway between two positive gains: some groups swap
+    assert len(ranked) >= 2 and ranked[mid] - ranked[mid - 1] > 1e-3
+    manifest = lift.lift([("lsp", SAMPLE)], run_dir, tmp_path / "lifted", shard_size=100,
+                         fix_sides=model, fix_sides_px=margin)
+    want = {g: gains[g] > margin for g in SIDE_GROUPS}
+    assert manifest["counts"]["sides_swapped"] == {g: int(m.sum()) for g, m in want.items()}
+    assert 0 < sum(manifest["counts"]["sides_swapped"].values()) < 2 * len(entries)
+    samples = [label for shard in list_shards(tmp_path / "lifted") for _, _, label in iter_shard(shard)]
+    assert len(samples) == len(entries)
+    for n, label in enumerate(samples):
+        assert label["source_ids"] == [pool.ids[entries[n]]]
+        groups = [g for g in SIDE_GROUPS if want[g][n]]
+        assert label["lifted"].get("sides_swapped", []) == groups
+        gt, v = gts[n], vis[n]
+        for g in groups:
+            gt, v = swap_sides(gt, g), swap_sides(v, g, axis=-1)
+        assert label["visibility"] == v.astype(int).tolist()
+        np.testing.assert_allclose(np.asarray(label["pose_2d"])[v], gt[v], atol=1e-3)
+    with pytest.raises(InvalidInputError, match="fix-sides-px"):
+        lift.lift([("lsp", SAMPLE)], run_dir, tmp_path / "bad", fix_sides=model, fix_sides_px=0.0)
