@@ -53,13 +53,35 @@ def export_onnx(graph: torch.nn.Module, path: str | os.PathLike) -> None:
     os.replace(tmp, path)
 
 
+def same_ranking(got_ids: np.ndarray, want_ids: np.ndarray, want_scores: np.ndarray, atol: float
+                 ) -> np.ndarray | None:
+    """Whether two top-k rankings name the same classes, in the same order but among near-equal scores.
+
+    got_ids, want_ids: (B, T) class ids, best first; want_scores: (B, T) the
+    reference's scores. Two classes whose scores lie within ``atol`` may swap
+    ranks (float rounding decides their order), and a class ranked by one side
+    only may stand where the reference's score is within ``atol`` of its last.
+    Returns (B, T) int: the reference's rank of each ``got`` class, -1 for one
+    past its top-k; None when the rankings disagree beyond that.
+    """
+    ranks = np.full(got_ids.shape, -1)
+    for b, t in np.ndindex(*got_ids.shape):
+        where = np.flatnonzero(want_ids[b] == got_ids[b, t])
+        ranks[b, t] = where[0] if len(where) else -1
+        score = want_scores[b, ranks[b, t]]  # -1: the class scores at most the reference's last
+        if abs(want_scores[b, t] - score) > atol:
+            return None
+    return ranks
+
+
 def check_parity(graph: torch.nn.Module, onnx_path: str | os.PathLike, batch: int = 2, seed: int = 0,
                  atol: float = PARITY_ATOL) -> float:
     """Run torch and onnxruntime on one random batch; returns the largest score difference.
 
     Raises ModelCardError when the scores differ by more than ``atol``, the
-    top-k class ids differ, or the poses differ by more than ``POSE_RTOL``
-    relative (plus ``POSE_ATOL`` mm or px).
+    top-k class ids differ (but for the order of classes whose scores lie
+    within ``atol``: ``same_ranking``), or the poses of a class differ by more
+    than ``POSE_RTOL`` relative (plus ``POSE_ATOL`` mm or px).
     """
     import onnxruntime as ort
 
@@ -69,8 +91,11 @@ def check_parity(graph: torch.nn.Module, onnx_path: str | os.PathLike, batch: in
     session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
     got = session.run(list(OUTPUT_NAMES), {INPUT_NAME: x})
     diff = float(np.abs(got[0] - want[0]).max())
-    poses_agree = all(np.allclose(g, w, rtol=POSE_RTOL, atol=POSE_ATOL) for g, w in zip(got[2:], want[2:]))
-    if diff > atol or not np.array_equal(got[1], want[1]) or not poses_agree:
+    ranks = same_ranking(got[1], want[1], want[0], atol)
+    poses_agree = ranks is not None and all(
+        np.allclose(g[b, t], w[b, ranks[b, t]], rtol=POSE_RTOL, atol=POSE_ATOL)
+        for g, w in zip(got[2:], want[2:]) for b, t in np.argwhere(ranks >= 0))
+    if diff > atol or not poses_agree:
         raise ModelCardError(f"{onnx_path}: onnxruntime and torch disagree (max score difference {diff:.2e})",
                              field="onnx")
     return diff

@@ -100,3 +100,32 @@ def test_exported_weights_start_a_fine_tuning_run_and_give_the_same_graph(traine
     # An export without weights removes the stale file.
     export_model(result.checkpoint, tmp_path / "model")
     assert not weights_path.exists()
+
+
+def test_same_ranking_allows_only_near_ties_to_swap():
+    from services.train.export import same_ranking
+
+    want_ids = np.array([[7, 3, 5, 1]])
+    scores = np.array([[0.5, 0.2, 0.19999, 0.1]])
+    np.testing.assert_array_equal(same_ranking(want_ids, want_ids, scores, 1e-4), [[0, 1, 2, 3]])
+    # Classes 3 and 5 score within 1e-4 of each other: their order is rounding's.
+    np.testing.assert_array_equal(same_ranking(np.array([[7, 5, 3, 1]]), want_ids, scores, 1e-4), [[0, 2, 1, 3]])
+    assert same_ranking(np.array([[7, 5, 3, 1]]), want_ids, scores, 1e-6) is None  # not within 1e-6
+    assert same_ranking(np.array([[3, 7, 5, 1]]), want_ids, scores, 1e-4) is None  # 0.5 against 0.2
+    # A class outside the reference's top-k may stand only where its scores reach down to the last.
+    np.testing.assert_array_equal(same_ranking(np.array([[7, 3, 5, 9]]), want_ids, scores, 1e-4), [[0, 1, 2, -1]])
+    assert same_ranking(np.array([[7, 9, 5, 1]]), want_ids, scores, 1e-4) is None
+
+
+def test_check_parity_refuses_a_graph_that_is_not_the_exported_one(trained_run, tmp_path):
+    from services.train.export import check_parity
+    from services.train.fit import graph_from_checkpoint, load_checkpoint
+
+    result, _ = trained_run
+    export_model(result.checkpoint, tmp_path / "model")
+    graph, _ = graph_from_checkpoint(load_checkpoint(result.checkpoint))
+    assert check_parity(graph, tmp_path / "model" / "model.onnx") < 1e-4
+    with torch.no_grad():
+        next(p for p in graph.parameters() if p.ndim == 4).mul_(3.0)  # another network
+    with pytest.raises(ModelCardError, match="disagree"):
+        check_parity(graph, tmp_path / "model" / "model.onnx")
