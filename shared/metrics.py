@@ -107,14 +107,12 @@ def side_swap_gain(pred: np.ndarray, gt: np.ndarray, visible: np.ndarray, group:
     (``swap_sides``). Returns (N,) px; positive where the swap fits better, 0
     where no joint of the group is visible on both sides.
     """
-    _check_pair(pred, gt, 2)
     visible = np.asarray(visible, bool)
     both = visible & swap_sides(visible, group, axis=-1)
     joints = list(SIDE_GROUPS[group])
-    n = both[:, joints].sum(axis=1)
-    as_given = np.where(both, joint_distances(pred, gt), 0.0)[:, joints].sum(axis=1)
-    swapped = np.where(both, joint_distances(pred, swap_sides(gt, group)), 0.0)[:, joints].sum(axis=1)
-    return np.where(n > 0, (as_given - swapped) / np.maximum(n, 1), 0.0)
+    gain = (pose_2d_error(pred, gt, both) - pose_2d_error(pred, swap_sides(gt, group), both))[:, joints]
+    n = np.count_nonzero(~np.isnan(gain), axis=1)
+    return np.where(n > 0, np.nansum(gain, axis=1) / np.maximum(n, 1), 0.0)
 
 
 def mean_visible_error(errors: np.ndarray, joints: Sequence[int] = EVAL_JOINTS) -> float:
