@@ -66,6 +66,9 @@ class Settings(BaseSettings):
     scale_jitter: float = Field(0.1, ge=0.0, lt=0.5, description="max relative zoom about the centre")
     shift_jitter: float = Field(0.0, ge=0.0, lt=0.5, description="max shift of the content along each axis, as a "
                                 "share of the crop's side (a person off the crop's centre)")
+    erase_prob: float = Field(0.0, ge=0.0, le=1.0, description="share of samples with a random rectangle (0.02 "
+                              "to 0.2 of the crop's area) filled with noise, the labels kept: an occluder "
+                              "(random erasing)")
     roll_prob: float = Field(0.0, ge=0.0, le=1.0, description="share of samples whose camera rolls by any angle "
                              "(the classes are fitted on poses rolled the same way)")
     tilt_deg: float = Field(0.0, ge=0.0, le=180.0, description="the other samples' camera tilts by up to this, degrees")

@@ -42,7 +42,10 @@ Choices where the paper is silent (written down here, as DESIGN.md asks):
   is set, a shift of the content by up to that share of the side along each
   axis (the person is rarely centred in a user's crop; 2D labels follow; the
   3D pose, being torso-centred and in mm, does not change), and a per-channel
-  colour gain.
+  colour gain. Last, when ``erase_prob`` is set, with that probability a
+  random rectangle of the image (``ERASE_AREA`` of its area, aspect ratio
+  within ``ERASE_ASPECT``) is filled with uniform noise, the labels kept: an
+  occluder over part of the person (random erasing, Zhong et al. 2017).
 - **Soft targets** (``soft_label_px`` > 0) for lifted real photos
   (``services.train.lift``; a label with a ``lifted`` entry): after
   augmentation, the target is a distribution over the classes,
@@ -94,9 +97,13 @@ class Augment:
     roll_prob: float = 0.0
     tilt_deg: float = 0.0
     shift_jitter: float = 0.0
+    erase_prob: float = 0.0
 
 
-NO_AUGMENT = Augment(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+NO_AUGMENT = Augment(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+#: Random erasing: the rectangle's share of the image area, and its width / height, drawn log-uniform.
+ERASE_AREA = (0.02, 0.2)
+ERASE_ASPECT = (0.3, 1 / 0.3)
 
 
 def draw_rolls(aug: Augment, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
@@ -263,6 +270,24 @@ def jitter_colour(image: np.ndarray, gains: np.ndarray) -> np.ndarray:
     return np.clip(image.astype(np.float32) * gains.astype(np.float32), 0, 255).astype(np.uint8)
 
 
+def erase_rectangle(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A copy of an (H, W, 3) uint8 image with one random rectangle filled with uniform noise 0..255.
+
+    The rectangle covers ``ERASE_AREA`` of the image (uniform) with a width /
+    height ratio in ``ERASE_ASPECT`` (log-uniform), clipped to the image, at a
+    uniform position where it fits.
+    """
+    h, w = image.shape[:2]
+    area = rng.uniform(*ERASE_AREA) * h * w
+    aspect = np.exp(rng.uniform(*np.log(ERASE_ASPECT)))
+    eh = int(np.clip(round(np.sqrt(area / aspect)), 1, h))
+    ew = int(np.clip(round(np.sqrt(area * aspect)), 1, w))
+    top, left = int(rng.integers(0, h - eh + 1)), int(rng.integers(0, w - ew + 1))
+    out = image.copy()
+    out[top:top + eh, left:left + ew] = rng.integers(0, 256, (eh, ew, image.shape[2]), dtype=np.uint8)
+    return out
+
+
 def augment_sample(image: np.ndarray, pose_2d: np.ndarray, pose_3d: np.ndarray, visible: np.ndarray,
                    aug: Augment, rng: np.random.Generator
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
@@ -282,6 +307,8 @@ def augment_sample(image: np.ndarray, pose_2d: np.ndarray, pose_3d: np.ndarray, 
         image, pose_2d = zoom_sample(image, pose_2d, scale, (float(dx), float(dy)))
     if aug.colour_jitter > 0:
         image = jitter_colour(image, rng.uniform(1 - aug.colour_jitter, 1 + aug.colour_jitter, 3))
+    if aug.erase_prob > 0 and rng.random() < aug.erase_prob:  # drawn last: runs without it keep their streams
+        image = erase_rectangle(image, rng)
     return image, pose_2d, pose_3d, visible, flipped
 
 

@@ -315,7 +315,7 @@ def _setup_distributed(device: torch.device) -> tuple[int, int, torch.device]:
 
 def augment_of(settings: Settings) -> Augment:
     return Augment(settings.flip_prob, settings.colour_jitter, settings.scale_jitter, settings.roll_prob,
-                   settings.tilt_deg, settings.shift_jitter)
+                   settings.tilt_deg, settings.shift_jitter, settings.erase_prob)
 
 
 def rolled_labels(labels: LabelSet, aug: Augment, seed: int) -> tuple[np.ndarray, np.ndarray]:

@@ -220,6 +220,40 @@ def test_shift_jitter_stays_in_range_and_leaves_other_runs_streams_alone():
                                                             ).astype(np.uint8))
 
 
+def test_erase_rectangle_fills_one_rectangle_of_the_drawn_size_with_noise():
+    image = np.full((220, 220, 3), 7, np.uint8)
+    areas, aspects = [], []
+    for seed in range(200):
+        out = data.erase_rectangle(image, np.random.default_rng(seed))
+        rows, cols = np.flatnonzero((out != 7).any(axis=(1, 2))), np.flatnonzero((out != 7).any(axis=(0, 2)))
+        top, bottom, left, right = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        outside = np.ones((220, 220), bool)
+        outside[top:bottom, left:right] = False
+        assert (out[outside] == 7).all()  # nothing changed outside the rectangle
+        assert out[top:bottom, left:right].std() > 50  # uniform noise 0..255 inside (std 73.9)
+        areas.append((bottom - top) * (right - left) / 220 ** 2)
+        aspects.append((right - left) / (bottom - top))
+    assert (image == 7).all()  # the input is left alone
+    # Rounding to whole pixels and clipping to the image move the bounds by a little.
+    assert 0.02 * 0.9 <= min(areas) and max(areas) <= 0.2 * 1.05 and max(areas) > 0.15
+    assert 0.3 * 0.9 <= min(aspects) and max(aspects) <= 1.1 / 0.3 and min(aspects) < 0.5 < 2.0 < max(aspects)
+
+
+def test_erase_prob_keeps_the_labels_and_the_draws_before_it():
+    image = np.full((220, 220, 3), 100, np.uint8)
+    pose_2d, pose_3d, vis = np.full((14, 2), 110.0, np.float32), np.zeros((14, 3), np.float32), np.ones(14)
+    plain = data.augment_sample(image, pose_2d, pose_3d, vis, data.Augment(0.5, 0.2, 0.1), np.random.default_rng(5))
+    erased = data.augment_sample(image, pose_2d, pose_3d, vis, data.Augment(0.5, 0.2, 0.1, erase_prob=1.0),
+                                 np.random.default_rng(5))
+    for a, b in zip(plain[1:], erased[1:]):
+        np.testing.assert_array_equal(a, b)
+    changed = (plain[0] != erased[0]).any(axis=2)
+    assert 0.01 < changed.mean() <= 0.2 * 1.05
+    never = [data.augment_sample(image, pose_2d, pose_3d, vis, data.Augment(0.0, 0.0, 0.0, erase_prob=0.0),
+                                 np.random.default_rng(i))[0] for i in range(20)]
+    assert all((im == 100).all() for im in never)
+
+
 def test_roll_turns_the_image_with_the_labels():
     image = np.zeros((220, 220, 3), np.uint8)
     pose_3d = np.zeros((14, 3), np.float32)
