@@ -318,7 +318,7 @@ def extend(cfg: dict, root: Path, attempt: int = 1) -> dict:
     tune = {k: v for k, v in cfg["finetune"].items() if k != "synthetic_shards"}
     fit(cfg, root, base / "finetune",
         {**tune, **more, "seed": more["seed"] + offset, "init_from": weights, "shards": extend_data(base)})
-    if not (base / "eval.json").exists():
+    if not evaluates_last_checkpoint(base):
         export(cfg, base / "finetune", base / "model", card["id"], weights=True)
         eval_real(cfg, base / "model", base / "eval.json", "--baseline")  # the mean pose: from weights.pt
     if carried.is_dir():  # the round is done: what was carried goes, to be committed with the outcome
@@ -335,6 +335,15 @@ def extend(cfg: dict, root: Path, attempt: int = 1) -> dict:
     print(f"extend: held-out top-1 {before:.2f} -> {after:.2f} px; "
           + ("shipped to models/default" if shipped else "not shipped (no better)"))
     return {"from": before, "to": after, "shipped": shipped}
+
+
+def evaluates_last_checkpoint(base: Path) -> bool:
+    """Whether BASE/eval.json is the evaluation of the run in BASE/finetune as it stands: written after its
+    checkpoint (a run trained again, or anew, since its last evaluation makes it stale)."""
+    evaluation, checkpoint = base / "eval.json", base / "finetune" / RUN_FILES[0]
+    if not evaluation.exists():
+        return False
+    return not checkpoint.exists() or evaluation.stat().st_mtime_ns > checkpoint.stat().st_mtime_ns
 
 
 def extend_data(base: Path) -> list[Path]:

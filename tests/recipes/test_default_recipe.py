@@ -322,6 +322,22 @@ def test_a_parked_round_continues_in_another_checkout_to_the_uninterrupted_runs_
     assert not carried.exists()  # the round is done: the carried folder goes
 
 
+def test_an_evaluation_older_than_the_runs_checkpoint_is_stale(tmp_path):
+    import os
+
+    evaluation, checkpoint = tmp_path / "eval.json", tmp_path / "finetune" / recipe.RUN_FILES[0]
+    assert not recipe.evaluates_last_checkpoint(tmp_path)  # none yet
+    evaluation.write_text("{}")
+    assert recipe.evaluates_last_checkpoint(tmp_path)  # no run to be newer than it
+    checkpoint.parent.mkdir()
+    checkpoint.write_bytes(b"")
+    os.utime(evaluation, ns=(10**18, 10**18))
+    os.utime(checkpoint, ns=(2 * 10**18, 2 * 10**18))
+    assert not recipe.evaluates_last_checkpoint(tmp_path)  # the run trained on (or anew) after it
+    os.utime(evaluation, ns=(3 * 10**18, 3 * 10**18))
+    assert recipe.evaluates_last_checkpoint(tmp_path)
+
+
 def test_park_without_a_checkpoint_is_a_clear_error(tmp_path, monkeypatch):
     from shared.errors import DataSourceError
 
