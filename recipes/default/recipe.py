@@ -296,7 +296,8 @@ def extend(cfg: dict, root: Path, attempt: int = 1) -> dict:
     legs' or arms' sides of the pool annotations that the starting model's answers find swapped by over that
     many px, ``services.train.lift``).
     The run is exported with its weights and measured on the held-out photos with the mean pose beside
-    it; it replaces models/default when its 13-joint top-1 error is below the shipped card's, and its
+    it; it replaces models/default when its 13-joint top-1 error is below the shipped card's by more than
+    ``min_gain_px`` (default 0: any gain; a shipped model adds its megabytes to the repository), and its
     card's ``reproduce`` is the old one plus this step, at the commit it ran (the config of the next round
     may differ). Resumable like the steps it is made of. A round is deterministic (its seeds follow from the
     count of earlier rounds): ``attempt`` N > 1 runs it again in extend-VERSION-aN with both seeds moved by
@@ -312,6 +313,7 @@ def extend(cfg: dict, root: Path, attempt: int = 1) -> dict:
     images = more.pop("synthesis")
     synth(cfg, root, base / "shards", {**images, "seed": images["seed"] + offset})
     lift(cfg, root, base, classes=weights, fix_sides_px=more.pop("fix_sides_px", None))
+    min_gain = more.pop("min_gain_px", 0.0)
     carried = CARRY_DIR / base.name
     if carried.is_dir() and not (base / "finetune" / RUN_FILES[0]).exists():
         unpark(carried, base)
@@ -326,14 +328,14 @@ def extend(cfg: dict, root: Path, attempt: int = 1) -> dict:
         print(f"extend: the round is done; removed {carried}")
     before = card["metrics"][key]["pose_2d_px"]["top1"]["all"]
     after = json.loads((base / "eval.json").read_text())["results"][key]["pose_2d_px"]["top1"]["all"]
-    shipped = after < before
+    shipped = after < before - min_gain
     if shipped:
         export(cfg, base / "finetune", MODEL_DIR, card["id"], base / "eval.json", weights=True)
         command = EXTEND_COMMAND + (f" --attempt {attempt}" if attempt > 1 else "")
         set_reproduce(MODEL_DIR, [*card["training"]["reproduce"],
                                   f"{command}  # from version {card['version']}, at commit {commit}"])
     print(f"extend: held-out top-1 {before:.2f} -> {after:.2f} px; "
-          + ("shipped to models/default" if shipped else "not shipped (no better)"))
+          + ("shipped to models/default" if shipped else f"not shipped (not better by over {min_gain} px)"))
     return {"from": before, "to": after, "shipped": shipped}
 
 

@@ -152,7 +152,7 @@ def test_the_sweep_is_a_step_of_its_own_and_its_candidates_are_named_once():
 
 
 @pytest.mark.parametrize("after,shipped,rounds,attempt", [(29.5, True, 0, 1), (31.5, False, 0, 1), (29.5, True, 2, 1),
-                                                          (29.5, True, 2, 3)])
+                                                          (29.5, True, 2, 3), (30.995, False, 0, 1)])
 def test_extend_trains_the_shipped_model_further_and_ships_it_only_when_better(tmp_path, monkeypatch, after,
                                                                                shipped, rounds, attempt):
     from services.synth.local import build_parser as synth_parser
@@ -195,6 +195,8 @@ def test_extend_trains_the_shipped_model_further_and_ships_it_only_when_better(t
     # The starting model's answers correct the pool's swapped sides; fit is not given the lift's field.
     assert lifted["fix_sides"] == model_dir and lifted["fix_sides_px"] == cfg["extend"]["fix_sides_px"] > 0
     assert "fix_sides_px" not in tune
+    # A gain within min_gain_px (30.995 against 31.0) is a tie: it does not ship.
+    assert cfg["extend"]["min_gain_px"] > 0.005 and "min_gain_px" not in tune
     assert tune["init_from"] == model_dir / "weights.pt" and tune["shards"] == [base / "lifted", base / "shards"]
     assert tune["run_dir"] == base / "finetune" and tune["lr"] == cfg["extend"]["lr"]
     assert tune["max_steps"] == tune["decay_steps"] == cfg["extend"]["max_steps"]
