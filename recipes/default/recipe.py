@@ -98,16 +98,31 @@ def synth(cfg: dict, root: Path, out: Path | None = None, overrides: dict | None
 
 def fit(cfg: dict, root: Path, run_dir: Path | None = None, overrides: dict | None = None) -> None:
     """A run of config ``fit`` (plus ``overrides``) on ROOT/shards in ``run_dir`` (default ROOT/train),
-    or its resumption where ``run_dir`` holds a checkpoint."""
+    or its resumption where ``run_dir`` holds a checkpoint: SystemExit, naming them, when the run was
+    started with settings other than these (the config changed since; the run is left as it is)."""
     run_dir = run_dir or root / "train"
+    options = {"shards": [root / "shards"], **cfg["fit"], **(overrides or {})}
     cmd = [sys.executable, "-m", "services.train", "fit"]
-    if (run_dir / "checkpoint.pt").exists():
+    if (run_dir / RUN_FILES[0]).exists():
+        refuse_changed_settings(run_dir, options)
         cmd += ["--resume", "--run-dir", str(run_dir)]
     else:
         cmd += ["--run-dir", str(run_dir)]
-        for key, value in {"shards": [root / "shards"], **cfg["fit"], **(overrides or {})}.items():
+        for key, value in options.items():
             cmd += ["--" + key.replace("_", "-"), *map(str, value if isinstance(value, list) else [value])]
     run(cmd)
+
+
+def refuse_changed_settings(run_dir: Path, options: dict) -> None:
+    """SystemExit when the run in ``run_dir`` was started with settings other than ``options``: resumed
+    as it is, it would finish under its old settings while its card named the config of today."""
+    from services.train.fit import load_checkpoint, settings_changes
+
+    changed = settings_changes(load_checkpoint(run_dir)["settings"], options)
+    if changed:
+        what = "; ".join(f"{k}: {old!r} in the run, {new!r} now" for k, (old, new) in changed.items())
+        raise SystemExit(f"error: {run_dir} was started with other settings than the config gives ({what}). "
+                         "Put the config back to finish it, or move the folder aside to start it again.")
 
 
 def lift(cfg: dict, root: Path, base: Path | None = None, classes: Path | None = None,
@@ -402,7 +417,8 @@ def unpark(carried: Path, base: Path) -> None:
     changed = [name for name, hashes in shard_hashes(data).items() if hashes != carry["shards"].get(name)]
     ckpt = load_checkpoint(carried / RUN_FILES[0])
     run_dir = base / "finetune"
-    ckpt["settings"] = {**ckpt["settings"], "run_dir": str(run_dir), "shards": [str(d) for d in data]}
+    ckpt["settings"] = {**ckpt["settings"], "run_dir": str(run_dir), "shards": [str(d) for d in data],
+                        "init_from": str(MODEL_DIR / WEIGHTS_NAME)}  # the round's start, in this checkout
     run_dir.mkdir(parents=True, exist_ok=True)
     for name in RUN_FILES[1:]:
         shutil.copyfile(carried / name, run_dir / name)

@@ -252,17 +252,22 @@ def resume_settings(run_dir: str | os.PathLike, overrides: dict | None = None) -
     Raises InvalidInputError when an override changes a field of
     LOCKED_ON_RESUME, DataSourceError when there is no checkpoint.
     """
-    ckpt = load_checkpoint(Path(run_dir) / CHECKPOINT_NAME)
-    saved = ckpt["settings"]
+    saved = load_checkpoint(Path(run_dir) / CHECKPOINT_NAME)["settings"]
     overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
-    candidate = Settings(**{**saved, **overrides, "run_dir": Path(run_dir)})
-    current = candidate.model_dump(mode="json")
-    saved = Settings(**{**saved, "run_dir": Path(run_dir)}).model_dump(mode="json")  # an older run: defaults
-    changed = [k for k in LOCKED_ON_RESUME if current[k] != saved[k]]
+    changed = [k for k in settings_changes(saved, overrides) if k in LOCKED_ON_RESUME]
     if changed:
         raise InvalidInputError(f"a resumed run cannot change {changed}; start a new run directory instead",
                                 fields=changed)
-    return candidate
+    return Settings(**{**saved, **overrides, "run_dir": Path(run_dir)})
+
+
+def settings_changes(saved: dict, overrides: dict) -> dict[str, tuple]:
+    """{field: (saved value, new value)} for each field that ``overrides`` (Settings fields) would change in
+    a checkpoint's ``saved`` settings, both as JSON values (paths as strings; fields a run older than a
+    field lacks read as its default)."""
+    before = Settings(**saved).model_dump(mode="json")
+    after = Settings(**{**saved, **overrides}).model_dump(mode="json")
+    return {k: (before[k], after[k]) for k in overrides if before[k] != after[k]}
 
 
 def load_init(settings: Settings) -> dict:

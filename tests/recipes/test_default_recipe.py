@@ -1,6 +1,7 @@
 """The default recipe builds CLI commands that the real parsers accept, in the documented order."""
 
 import json
+import re
 import shutil
 import signal
 import subprocess
@@ -11,7 +12,8 @@ import torch
 from recipes.default import recipe
 from services.train import fit as fit_module
 from services.train.__main__ import build_parser, main as train_main
-from services.train.fit import fit, load_checkpoint
+from services.train.config import Settings
+from services.train.fit import fit, load_checkpoint, save_atomic, weights_only
 from tests.services.train.conftest import toy_settings
 
 
@@ -38,11 +40,32 @@ def test_finetune_starts_from_fit_on_lifted_photos_and_some_synthetic_shards(tmp
     assert tune_args["init_from"] == tmp_path / "train"
     assert tune_args["shards"] == [tmp_path / "lifted"] + [tmp_path / "shards" / f"shard-{i:05d}.tar" for i in range(n)]
     assert tune_args["lr"] == cfg["finetune"]["lr"] and tune_args["num_classes"] == cfg["fit"]["num_classes"]
-    # A run with a checkpoint resumes instead.
-    (tmp_path / "finetune").mkdir()
-    (tmp_path / "finetune" / "checkpoint.pt").write_bytes(b"")
+    # A run with a checkpoint resumes instead, when it was started with the config's settings.
+    write_checkpoint_of(tune_args)
     recipe.finetune(cfg, tmp_path)
-    assert commands[-1][:2] == ["fit", "--resume"]
+    assert commands[-1] == ["fit", "--resume", "--run-dir", str(tmp_path / "finetune")]
+
+
+def write_checkpoint_of(fit_args: dict) -> None:
+    """A checkpoint (its settings only) of the run that parsed ``fit`` arguments start, in its run dir."""
+    settings = Settings(**{k: v for k, v in fit_args.items() if k not in ("command", "resume")})
+    settings.run_dir.mkdir(parents=True, exist_ok=True)
+    torch.save({"format": fit_module.CHECKPOINT_FORMAT, "settings": settings.model_dump(mode="json")},
+               settings.run_dir / "checkpoint.pt")
+
+
+def test_a_run_started_with_other_settings_is_not_resumed_under_the_new_config(tmp_path, commands):
+    cfg = json.loads(recipe.CONFIG.read_text())
+    recipe.fit(cfg, tmp_path)
+    write_checkpoint_of(vars(build_parser().parse_args(commands.pop())))
+    run_dir = tmp_path / "train"
+    before = (run_dir / "checkpoint.pt").read_bytes()
+    lr, seed = cfg["fit"]["lr"], cfg["fit"]["seed"]
+    cfg["fit"] = {**cfg["fit"], "lr": lr / 2, "seed": seed + 1}
+    with pytest.raises(SystemExit, match=re.escape(f"lr: {lr!r} in the run, {lr / 2!r} now; "
+                                                   f"seed: {seed!r} in the run, {seed + 1!r} now")):
+        recipe.fit(cfg, tmp_path)
+    assert commands == [] and (run_dir / "checkpoint.pt").read_bytes() == before  # nothing ran, nothing lost
 
 
 def test_the_shipped_run_is_one_the_recipe_evaluates():
@@ -132,10 +155,8 @@ def test_sweep_takes_each_candidate_through_both_stages_and_ranks_them_on_the_re
         assert shipped["refine"] and not classes["refine"] and shipped["flip"] is cfg["flip_test"]
 
     # Run again over finished runs: the runs resume (and stop at once), the evaluations are kept.
-    for cand in SWEEP["candidates"]:
-        for run_name in ("train", "finetune"):
-            (tmp_path / "sweep" / cand["name"] / run_name).mkdir(parents=True)
-            (tmp_path / "sweep" / cand["name"] / run_name / "checkpoint.pt").write_bytes(b"")
+    for fit_args in (a for a in ran if a["command"] == "fit"):
+        write_checkpoint_of(fit_args)
     ran.clear()
     assert recipe.sweep(cfg, tmp_path) == rows
     assert [a["command"] for a in ran] == ["fit", "lift", "fit"] * 2
@@ -249,10 +270,15 @@ def test_repo_commit_marks_changed_code_but_not_a_replaced_model(tmp_path, monke
 
 
 def test_a_parked_round_continues_in_another_checkout_to_the_uninterrupted_runs_weights(tmp_path, monkeypatch,
-                                                                                         toy_shards):
-    cfg = json.loads(recipe.CONFIG.read_text())
+                                                                                         toy_shards, trained_run):
     model_dir = tmp_path / "models" / "default"
     model_dir.mkdir(parents=True)
+    save_atomic(weights_only(load_checkpoint(trained_run[0].checkpoint)), model_dir / "weights.pt")
+    toy = toy_settings(toy_shards, tmp_path, max_steps=6, init_from=model_dir / "weights.pt")
+    cfg = json.loads(recipe.CONFIG.read_text())  # its round's settings made the toy run's
+    cfg["fit"] = toy.model_dump(mode="json", exclude_unset=True, exclude={"shards", "run_dir", "init_from"})
+    cfg["finetune"] = {"synthetic_shards": 0}
+    cfg["extend"] = {"synthesis": cfg["extend"]["synthesis"], "seed": toy.seed}
     card = {"id": "m", "version": "abc123", "training": {"reproduce": []},
             "metrics": {"lsp:lspet/onnx:m": {"pose_2d_px": {"top1": {"all": 31.0}}}}}
     (model_dir / "model.json").write_text(json.dumps(card))
@@ -266,8 +292,7 @@ def test_a_parked_round_continues_in_another_checkout_to_the_uninterrupted_runs_
         return base
 
     def settings(base):
-        return toy_settings(base, base / "finetune", max_steps=6).model_copy(
-            update={"shards": recipe.extend_data(base)})
+        return toy.model_copy(update={"shards": recipe.extend_data(base), "run_dir": base / "finetune"})
 
     whole = fit(settings(round_dir(tmp_path / "whole")))
     # Session 1: SIGTERM during step 3 (as `kill` would send it): the run writes its checkpoint and stops.
