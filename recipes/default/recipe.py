@@ -68,6 +68,8 @@ MODEL_DIR = REPO / MODEL_PATH
 CARRY_DIR = HERE / "carry"
 #: The files of a run directory that ``park`` keeps (the checkpoint, its log and its classes).
 RUN_FILES = ("checkpoint.pt", "metrics.jsonl", "classes.npz")
+#: The checkpoint of an ``extend`` round's run averaged with its start (config ``extend.average_with_start``).
+AVERAGED_NAME = "averaged.pt"
 #: How far ``extend --attempt N`` moves the round's seeds, per attempt after the first.
 ATTEMPT_SEED_STRIDE = 1000
 
@@ -249,9 +251,11 @@ def short_budget(steps: int) -> dict:
             "checkpoint_every": max(1, steps // 2)}
 
 
-def real_errors(path: Path) -> dict[str, float]:
-    """{"top1", "oracle"}: the 13-joint 2D errors (px) of the one model evaluated in the eval results ``path``."""
-    (result,) = json.loads(path.read_text())["results"].values()
+def real_errors(path: Path, key: str | None = None) -> dict[str, float]:
+    """{"top1", "oracle"}: the 13-joint 2D errors (px) of model ``key`` in the eval results ``path`` (None:
+    of the one model there)."""
+    results = json.loads(path.read_text())["results"]
+    (result,) = results.values() if key is None else [results[key]]
     return {which: groups["all"] for which, groups in result["pose_2d_px"].items()}
 
 
@@ -310,14 +314,16 @@ def extend(cfg: dict, root: Path, attempt: int = 1) -> dict:
     embedding the first time they appear, and more blocks when raised; ``fix_sides_px``: the lift swaps the
     legs' or arms' sides of the pool annotations that the starting model's answers find swapped by over that
     many px, ``services.train.lift``).
-    The run is exported with its weights and measured on the held-out photos with the mean pose beside
+    With ``average_with_start`` the round's outcome is the mean of the run's weights and the starting
+    model's (``services.train.average``; the run alone is measured too, in eval-run.json), else the run.
+    The outcome is exported with its weights and measured on the held-out photos with the mean pose beside
     it; it replaces models/default when its 13-joint top-1 error is below the shipped card's by more than
     ``min_gain_px`` (default 0: any gain; a shipped model adds its megabytes to the repository), and its
     card's ``reproduce`` is the old one plus this step, at the commit it ran (the config of the next round
     may differ). Resumable like the steps it is made of. A round is deterministic (its seeds follow from the
     count of earlier rounds): ``attempt`` N > 1 runs it again in extend-VERSION-aN with both seeds moved by
     (N - 1) x ATTEMPT_SEED_STRIDE, and the card's ``reproduce`` then names the attempt.
-    Returns {"from", "to"} (px) and "shipped".
+    Returns {"from", "to"} (px) and "shipped", and with ``average_with_start`` "run_alone" (px).
     """
     card = json.loads((MODEL_DIR / CARD_NAME).read_text())
     weights, key = MODEL_DIR / WEIGHTS_NAME, f"lsp:lspet/onnx:{card['id']}"
@@ -328,30 +334,37 @@ def extend(cfg: dict, root: Path, attempt: int = 1) -> dict:
     images = more.pop("synthesis")
     synth(cfg, root, base / "shards", {**images, "seed": images["seed"] + offset})
     lift(cfg, root, base, classes=weights, fix_sides_px=more.pop("fix_sides_px", None))
-    min_gain = more.pop("min_gain_px", 0.0)
+    min_gain, average = more.pop("min_gain_px", 0.0), more.pop("average_with_start", False)
     carried = CARRY_DIR / base.name
     if carried.is_dir() and not (base / "finetune" / RUN_FILES[0]).exists():
         unpark(carried, base)
     tune = {k: v for k, v in cfg["finetune"].items() if k != "synthetic_shards"}
     fit(cfg, root, base / "finetune",
         {**tune, **more, "seed": more["seed"] + offset, "init_from": weights, "shards": extend_data(base)})
+    outcome = base / AVERAGED_NAME if average else base / "finetune"  # what the round may ship
     if not evaluates_last_checkpoint(base):
-        export(cfg, base / "finetune", base / "model", card["id"], weights=True)
+        if average:  # the run alone is measured too: what the average adds to it
+            run([sys.executable, "-m", "services.train", "average", "--checkpoints", str(base / "finetune"),
+                 str(weights), "--out", str(outcome)])
+            export(cfg, base / "finetune", base / "model-run", card["id"])
+            eval_real(cfg, base / "model-run", base / "eval-run.json")
+        export(cfg, outcome, base / "model", card["id"], weights=True)
         eval_real(cfg, base / "model", base / "eval.json", "--baseline")  # the mean pose: from weights.pt
     if carried.is_dir():  # the round is done: what was carried goes, to be committed with the outcome
         shutil.rmtree(carried)
         print(f"extend: the round is done; removed {carried}")
-    before = card["metrics"][key]["pose_2d_px"]["top1"]["all"]
-    after = json.loads((base / "eval.json").read_text())["results"][key]["pose_2d_px"]["top1"]["all"]
+    before, after = card["metrics"][key]["pose_2d_px"]["top1"]["all"], real_errors(base / "eval.json", key)["top1"]
     shipped = after < before - min_gain
     if shipped:
-        export(cfg, base / "finetune", MODEL_DIR, card["id"], base / "eval.json", weights=True)
+        export(cfg, outcome, MODEL_DIR, card["id"], base / "eval.json", weights=True)
         command = EXTEND_COMMAND + (f" --attempt {attempt}" if attempt > 1 else "")
         set_reproduce(MODEL_DIR, [*card["training"]["reproduce"],
                                   f"{command}  # from version {card['version']}, at commit {commit}"])
-    print(f"extend: held-out top-1 {before:.2f} -> {after:.2f} px; "
+    alone = {"run_alone": real_errors(base / "eval-run.json")["top1"]} if average else {}
+    print(f"extend: held-out top-1 {before:.2f} -> {after:.2f} px"
+          + (f" (averaged with the start; the run alone: {alone['run_alone']:.2f} px); " if average else "; ")
           + ("shipped to models/default" if shipped else f"not shipped (not better by over {min_gain} px)"))
-    return {"from": before, "to": after, "shipped": shipped}
+    return {"from": before, "to": after, "shipped": shipped, **alone}
 
 
 def evaluates_last_checkpoint(base: Path) -> bool:

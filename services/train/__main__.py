@@ -1,4 +1,4 @@
-"""The training CLI: ``python -m services.train {fit,eval,export,lift}``.
+"""The training CLI: ``python -m services.train {fit,eval,export,lift,average}``.
 
 ``fit`` takes one option per field of ``config.Settings`` (``--batch-size``,
 ``--shards DIR [DIR ...]``, ...); an option not given falls back to the
@@ -93,6 +93,13 @@ def build_parser() -> argparse.ArgumentParser:
                         help="a model folder whose answers decide which annotations' legs or arms to swap")
     p_lift.add_argument("--fix-sides-px", type=float, default=20.0,
                         help="swap a group when the swapped annotation is this much closer to the answer (px)")
+
+    p_avg = sub.add_parser("average", help="one checkpoint whose weights are the mean of several runs' weights")
+    p_avg.add_argument("--checkpoints", type=Path, nargs="+", required=True, metavar="CKPT",
+                       help="checkpoint.pt files (or run directories) of one network and one set of classes; "
+                            "the first gives the settings, classes and history")
+    p_avg.add_argument("--out", type=Path, required=True, help="the checkpoint file to write (for export, eval, "
+                                                                "fit --init-from)")
     return parser
 
 
@@ -148,6 +155,15 @@ def _run(name: str, args: dict, command: str) -> int:
         manifest = lift(args["images"], args["classes"], args["out"], args["exclude_ids"], args["shard_size"],
                         args["fix_sides"], args["fix_sides_px"])
         print(json.dumps(manifest["counts"], default=str))
+        return 0
+    if name == "average":
+        from services.train.average import average_checkpoints
+        from services.train.fit import load_checkpoint, save_atomic
+
+        averaged = average_checkpoints([load_checkpoint(c) for c in args["checkpoints"]])
+        args["out"].parent.mkdir(parents=True, exist_ok=True)
+        save_atomic(averaged, args["out"])
+        print(json.dumps({"out": str(args["out"]), "averaged": [str(c) for c in args["checkpoints"]]}))
         return 0
     from services.train.evaluate import read_metrics
     from services.train.export import export_model

@@ -59,6 +59,8 @@ def build_card(ckpt: dict, onnx_path: Path, metrics: dict | None = None,
         "onnx_sha256": sha,
         "test_time_flip": flip,
     }
+    if ckpt.get("averaged_with"):  # average.average_checkpoints: the other runs in the weights
+        card["training"]["averaged_with"] = ckpt["averaged_with"]
     if head == "hybrid":
         card["answer"] = {
             "pose_2d": "the 2D joint branch, the same for every hypothesis" if refine else "the class mean",

@@ -172,13 +172,15 @@ def test_the_sweep_is_a_step_of_its_own_and_its_candidates_are_named_once():
         {k: c[k] for k in ("arch", "num_classes")} for c in cfg["sweep"]["candidates"]]
 
 
-@pytest.mark.parametrize("after,shipped,rounds,attempt", [(29.5, True, 0, 1), (31.5, False, 0, 1), (29.5, True, 2, 1),
-                                                          (29.5, True, 2, 3), (30.995, False, 0, 1)])
+@pytest.mark.parametrize("after,shipped,rounds,attempt,average", [
+    (29.5, True, 0, 1, False), (31.5, False, 0, 1, False), (29.5, True, 2, 1, False), (29.5, True, 2, 3, False),
+    (30.995, False, 0, 1, False), (29.5, True, 0, 1, True), (31.5, False, 2, 1, True)])
 def test_extend_trains_the_shipped_model_further_and_ships_it_only_when_better(tmp_path, monkeypatch, after,
-                                                                               shipped, rounds, attempt):
+                                                                               shipped, rounds, attempt, average):
     from services.synth.local import build_parser as synth_parser
 
     cfg = json.loads(recipe.CONFIG.read_text())
+    cfg["extend"] = {**cfg["extend"], "average_with_start": average}
     model_dir = tmp_path / "models" / "default"
     model_dir.mkdir(parents=True)
     key = "lsp:lspet/onnx:the-model"
@@ -199,16 +201,27 @@ def test_extend_trains_the_shipped_model_further_and_ships_it_only_when_better(t
         if args["command"] == "export":
             args["out"].mkdir(parents=True, exist_ok=True)
             (args["out"] / "model.json").write_text(json.dumps({**card, "training": {}}))
-        if args["command"] == "eval":
-            args["out"].write_text(json.dumps({"results": {key: {"pose_2d_px": {"top1": {"all": after}}}}}))
+        if args["command"] == "eval":  # the run alone (not averaged) scores 0.25 px worse
+            error = after + 0.25 * (args["model"].name == "model-run")
+            args["out"].write_text(json.dumps({"results": {key: {"pose_2d_px": {"top1": {"all": error}}}}}))
 
     monkeypatch.setattr(recipe, "run", run)
-    assert recipe.extend(cfg, tmp_path, attempt) == {"from": 31.0, "to": after, "shipped": shipped}
+    alone = {"run_alone": after + 0.25} if average else {}
+    assert recipe.extend(cfg, tmp_path, attempt) == {"from": 31.0, "to": after, "shipped": shipped, **alone}
     # Named by the starting model's version (and the attempt, after the first).
     base = tmp_path / ("extend-abc123" + ("-a3" if attempt == 3 else ""))
     offset = rounds + (attempt - 1) * recipe.ATTEMPT_SEED_STRIDE  # an attempt moves both seeds
-    assert [a["command"] for a in ran] == ["synth", "lift", "fit", "export", "eval"] + ["export"] * shipped
+    measured = ["average", "export", "eval", "export", "eval"] if average else ["export", "eval"]
+    assert [a["command"] for a in ran] == ["synth", "lift", "fit", *measured] + ["export"] * shipped
+    if average:  # the run's weights and the start's averaged; the run exported and measured alone beside it
+        averaged, run_alone, run_eval = ran.pop(3), ran.pop(3), ran.pop(3)
+        assert averaged["checkpoints"] == [base / "finetune", model_dir / "weights.pt"]
+        assert averaged["out"] == base / recipe.AVERAGED_NAME
+        assert run_alone["checkpoint"] == base / "finetune" and run_alone["out"] == base / "model-run"
+        assert not run_alone["weights"] and run_eval["model"] == base / "model-run" and not run_eval["baseline"]
     synth_args, lifted, tune, scratch, evaluation = ran[:5]
+    outcome = base / recipe.AVERAGED_NAME if average else base / "finetune"
+    assert scratch["checkpoint"] == outcome and all(a["checkpoint"] == outcome for a in ran[5:])  # measured, shipped
     assert synth_args["out"] == base / "shards" and synth_args["views_per_pose"] == cfg["synthesis"]["views_per_pose"]
     assert synth_args["num_poses"] == cfg["extend"]["synthesis"]["num_poses"]
     assert synth_args["seed"] == cfg["extend"]["synthesis"]["seed"] + offset != cfg["synthesis"]["seed"]  # new images
