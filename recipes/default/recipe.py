@@ -342,7 +342,7 @@ def extend(cfg: dict, root: Path, attempt: int = 1) -> dict:
     fit(cfg, root, base / "finetune",
         {**tune, **more, "seed": more["seed"] + offset, "init_from": weights, "shards": extend_data(base)})
     outcome = base / AVERAGED_NAME if average else base / "finetune"  # what the round may ship
-    if not evaluates_last_checkpoint(base):
+    if not evaluates_last_checkpoint(base, average):
         if average:  # the run alone is measured too: what the average adds to it
             run([sys.executable, "-m", "services.train", "average", "--checkpoints", str(base / "finetune"),
                  str(weights), "--out", str(outcome)])
@@ -367,11 +367,15 @@ def extend(cfg: dict, root: Path, attempt: int = 1) -> dict:
     return {"from": before, "to": after, "shipped": shipped, **alone}
 
 
-def evaluates_last_checkpoint(base: Path) -> bool:
-    """Whether BASE/eval.json is the evaluation of the run in BASE/finetune as it stands: written after its
-    checkpoint (a run trained again, or anew, since its last evaluation makes it stale)."""
-    evaluation, checkpoint = base / "eval.json", base / "finetune" / RUN_FILES[0]
-    if not evaluation.exists():
+def evaluates_last_checkpoint(base: Path, averaged: bool = False) -> bool:
+    """Whether BASE/eval.json is the evaluation of the round's outcome as it stands: written after the
+    checkpoint of the run in BASE/finetune (a run trained again, or anew, since makes it stale), of a model
+    (BASE/model) that is averaged with the round's start when ``averaged`` says so and only then (a round
+    measured before config ``average_with_start`` changed is stale too)."""
+    evaluation, checkpoint, card = base / "eval.json", base / "finetune" / RUN_FILES[0], base / "model" / CARD_NAME
+    if not (evaluation.exists() and card.exists()):
+        return False
+    if ("averaged_with" in json.loads(card.read_text())["training"]) != averaged:
         return False
     return not checkpoint.exists() or evaluation.stat().st_mtime_ns > checkpoint.stat().st_mtime_ns
 

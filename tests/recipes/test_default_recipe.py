@@ -368,14 +368,21 @@ def test_an_evaluation_older_than_the_runs_checkpoint_is_stale(tmp_path):
     evaluation, checkpoint = tmp_path / "eval.json", tmp_path / "finetune" / recipe.RUN_FILES[0]
     assert not recipe.evaluates_last_checkpoint(tmp_path)  # none yet
     evaluation.write_text("{}")
+    assert not recipe.evaluates_last_checkpoint(tmp_path)  # of no model
+    (tmp_path / "model").mkdir()
+    (tmp_path / "model" / "model.json").write_text('{"training": {}}')
     assert recipe.evaluates_last_checkpoint(tmp_path)  # no run to be newer than it
+    assert not recipe.evaluates_last_checkpoint(tmp_path, averaged=True)  # of the run alone, not the average
+    (tmp_path / "model" / "model.json").write_text('{"training": {"averaged_with": [{"step": 3}]}}')
+    assert recipe.evaluates_last_checkpoint(tmp_path, averaged=True)
+    assert not recipe.evaluates_last_checkpoint(tmp_path)  # of the average, where the run alone is asked for
     checkpoint.parent.mkdir()
     checkpoint.write_bytes(b"")
     os.utime(evaluation, ns=(10**18, 10**18))
     os.utime(checkpoint, ns=(2 * 10**18, 2 * 10**18))
-    assert not recipe.evaluates_last_checkpoint(tmp_path)  # the run trained on (or anew) after it
+    assert not recipe.evaluates_last_checkpoint(tmp_path, averaged=True)  # the run trained on (or anew) after it
     os.utime(evaluation, ns=(3 * 10**18, 3 * 10**18))
-    assert recipe.evaluates_last_checkpoint(tmp_path)
+    assert recipe.evaluates_last_checkpoint(tmp_path, averaged=True)
 
 
 def test_park_without_a_checkpoint_is_a_clear_error(tmp_path, monkeypatch):
