@@ -41,11 +41,14 @@ def average_checkpoints(ckpts: Sequence[dict]) -> dict:
     if len(ckpts) < 2:
         raise InvalidInputError(f"averaging needs two checkpoints or more, got {len(ckpts)}")
     first = ckpts[0]
+
+    def shapes(ckpt: dict) -> dict[str, tuple[int, ...]]:
+        return {k: tuple(v.shape) for k, v in ckpt["model"].items()}
+
     for i, other in enumerate(ckpts[1:], start=1):
         differ = [k for k in SAME_NETWORK if other[k] != first[k]]
         differ += [] if checkpoint_parts(other) == checkpoint_parts(first) else ["grown parts"]
-        shapes = {k: tuple(v.shape) for k, v in first["model"].items()}
-        differ += [] if {k: tuple(v.shape) for k, v in other["model"].items()} == shapes else ["tensors"]
+        differ += [] if shapes(other) == shapes(first) else ["tensors"]
         differ += [] if same_classes(first.get("classes"), other.get("classes")) else ["classes"]
         if differ:
             raise InvalidInputError(f"checkpoint {i} is not the same network as checkpoint 0: its {differ} differ",
