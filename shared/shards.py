@@ -204,6 +204,18 @@ def write_manifest(folder: str | os.PathLike, spec: dict, counts: dict, shards: 
     return manifest
 
 
+def finished_manifest(folder: str | os.PathLike, spec: dict) -> dict | None:
+    """``folder/manifest.json`` when it records ``spec`` and every shard it lists is there, else None:
+    the job that spec describes is finished in ``folder`` and need not run again."""
+    path = Path(folder) / "manifest.json"
+    if not path.exists():
+        return None
+    manifest = json.loads(path.read_text())
+    if manifest.get("spec") != spec or not all((Path(folder) / s["name"]).exists() for s in manifest["shards"]):
+        return None
+    return manifest
+
+
 def claim_output(out: str | os.PathLike, spec: dict) -> None:
     """Record the spec in OUT/spec.json; refuse to mix two different jobs in one folder.
 

@@ -310,12 +310,14 @@ def extend(cfg: dict, root: Path, attempt: int = 1) -> dict:
     fields over them (its ``seed`` plus one per earlier round too: augmentation is drawn from (seed, epoch,
     sample id) and the lifted photos keep their ids, so one seed would replay the same augmented copies
     every round; a new warm-up and cosine decay; ``context_blocks``, ``backbone_blocks`` and
-    ``global_context`` grow the network a context path, residual blocks and the 2D branch's view of the
-    embedding the first time they appear, and more blocks when raised; ``fix_sides_px``: the lift swaps the
+    ``global_context`` and ``refine_blocks`` grow the network a context path, residual blocks, the 2D
+    branch's view of the embedding and its refinement stage the first time they appear, and more
+    residual blocks when raised; ``fix_sides_px``: the lift swaps the
     legs' or arms' sides of the pool annotations that the starting model's answers find swapped by over that
     many px, ``services.train.lift``).
     With ``average_with_start`` the round's outcome is the mean of the run's weights and the starting
-    model's (``services.train.average``; the run alone is measured too, in eval-run.json), else the run.
+    model's (``services.train.average``; the run alone is measured too, in eval-run.json), else the run;
+    a round that grows the network is not averaged (its start has not the new parts).
     The outcome is exported with its weights and measured on the held-out photos with the mean pose beside
     it; it replaces models/default when its 13-joint top-1 error is below the shipped card's by more than
     ``min_gain_px`` (default 0: any gain; a shipped model adds its megabytes to the repository), and its
@@ -339,8 +341,12 @@ def extend(cfg: dict, root: Path, attempt: int = 1) -> dict:
     if carried.is_dir() and not (base / "finetune" / RUN_FILES[0]).exists():
         unpark(carried, base)
     tune = {k: v for k, v in cfg["finetune"].items() if k != "synthetic_shards"}
-    fit(cfg, root, base / "finetune",
-        {**tune, **more, "seed": more["seed"] + offset, "init_from": weights, "shards": extend_data(base)})
+    options = {**tune, **more, "seed": more["seed"] + offset, "init_from": weights, "shards": extend_data(base)}
+    grown = grown_parts(weights, options)
+    if average and grown:  # the start has no such parts to average with: the outcome is the run alone
+        print(f"extend: the run grows {grown} onto its start; its outcome is the run alone, not averaged")
+        average = False
+    fit(cfg, root, base / "finetune", options)
     outcome = base / AVERAGED_NAME if average else base / "finetune"  # what the round may ship
     if not evaluates_last_checkpoint(base, average):
         if average:  # the run alone is measured too: what the average adds to it
@@ -365,6 +371,14 @@ def extend(cfg: dict, root: Path, attempt: int = 1) -> dict:
           + (f" (averaged with the start; the run alone: {alone['run_alone']:.2f} px); " if average else "; ")
           + ("shipped to models/default" if shipped else f"not shipped (not better by over {min_gain} px)"))
     return {"from": before, "to": after, "shipped": shipped, **alone}
+
+
+def grown_parts(start: Path, options: dict) -> list[str]:
+    """The growable parts (``services.train.models.GROWABLE``) that a run of ``options`` from the checkpoint
+    ``start`` makes larger than the start has them."""
+    from services.train.fit import checkpoint_parts, load_checkpoint
+
+    return [part for part, have in checkpoint_parts(load_checkpoint(start)).items() if options.get(part, 0) > have]
 
 
 def evaluates_last_checkpoint(base: Path, averaged: bool = False) -> bool:

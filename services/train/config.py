@@ -44,6 +44,9 @@ class Settings(BaseSettings):
     global_context: int = Field(0, ge=0, le=1, description="hybrid head: 1 lets the 2D branch read the backbone's "
                                 "embedding (a linear map of it added at every cell); --init-from a checkpoint "
                                 "without it grows it, starting at zero")
+    refine_blocks: int = Field(0, ge=0, le=8, description="hybrid head: dilated convolutions of a second stage that "
+                               "refines the 2D branch's heatmaps from its features and all 14 joints' scores (0: "
+                               "none); --init-from a checkpoint without it grows it, starting at zero")
     kmeans_batch_size: int = Field(4096, ge=16)
 
     # Optimisation.
@@ -97,7 +100,7 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _context_needs_the_hybrid_head(self) -> "Settings":
-        for part in ("context_blocks", "global_context"):
+        for part in ("context_blocks", "global_context", "refine_blocks"):
             if getattr(self, part) and self.head != "hybrid":
                 raise ValueError(f"{part} belongs to the hybrid head's 2D branch, not to a {self.head!r} head")
         return self

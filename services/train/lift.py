@@ -32,7 +32,8 @@ paper corrected such cases by hand); this corrects only the clear ones, by the
 model's judgement. The held-out photos are never lifted, so never corrected.
 
 The output is a shard folder like synthesis writes (``spec.json``, shards,
-``manifest.json``); a rerun of the same spec keeps the complete shards.
+``manifest.json``); a rerun of the same spec keeps the complete shards, and one of a finished lift
+returns its manifest without cropping or asking the model again.
 """
 
 from __future__ import annotations
@@ -45,8 +46,8 @@ import numpy as np
 
 from shared.clustering import PoseClasses, assign_classes_2d
 from shared.errors import InvalidInputError
-from shared.shards import (chunk_range, claim_output, code_version, encode_jpeg, sample_label, sha256_file,
-                           shard_name, ShardWriter, write_manifest)
+from shared.shards import (chunk_range, claim_output, code_version, encode_jpeg, finished_manifest, sample_label,
+                           sha256_file, shard_name, ShardWriter, write_manifest)
 from shared.metrics import side_swap_gain
 from shared.skeleton import EVAL_JOINTS, SIDE_GROUPS, swap_sides
 from shared.sources import Pool, check_excluded, load_pool, read_id_list
@@ -157,6 +158,9 @@ def lift(sources: list[tuple[str, Path]], classes_path: str | os.PathLike, out: 
     if predictor is not None:
         spec["lift"]["fix_sides"] = {"model_version": predictor.card["version"], "margin_px": fix_sides_px}
     claim_output(out, spec)
+    finished = finished_manifest(out, spec)
+    if finished is not None:  # a rerun of a finished lift: no crops, no model pass
+        return finished
     exclude = read_id_list(exclude_ids) if exclude_ids else None
     pool = load_pool(sources, mirror=False, exclude_ids=exclude)
     check_excluded(pool, exclude)  # held-out photos must provably stay out

@@ -50,6 +50,15 @@ Heads (``head``):
   output, so a trained branch can grow it too. A wrist's heatmap cell sees a
   patch; whether the person faces the camera, and so which wrist is the
   left, is a question about the whole image.
+  ``refine_blocks`` > 0 adds a second stage after the heatmaps (as the
+  stages of a convolutional pose machine, Wei et al. 2016): a 1x1
+  convolution over the branch's mixed features and its 14 heatmap scores,
+  that many dilated 3x3 convolutions at the shallowest grid (dilation 2, 4,
+  8, ...: three see about the whole 28 x 28 grid), and a 1x1 convolution to
+  14 maps whose weights start at zero, added to the scores. Each joint's
+  scores can then follow where the others' lie (an ankle's from its knee's,
+  a left wrist's from the right one's), and since its output starts at zero
+  a trained branch can grow it too.
   Why: a class mean is a coarse answer (the nearest of K=1000 classes lies
   27.5 px from a held-out LSPET pose on average), while the branch learns
   the 2D pose from the real photos' own annotations.
@@ -105,11 +114,15 @@ TAPS = {"compact": ((3, 48), (5, 96), (7, 192)), "alexnet": ((3, 96), (7, 256), 
 JOINT_BRANCH_WIDTH = 64
 #: Dilations of the hybrid branch's context path, repeated as blocks are added.
 CONTEXT_DILATIONS = (1, 2, 4)
+#: Dilations of the hybrid branch's refinement stage (at the shallowest grid), repeated likewise.
+REFINE_DILATIONS = (2, 4, 8)
 #: The parts a run may grow onto a network without them (``fit``'s ``init_from``): the setting that
 #: sizes each (a count; 0: none) and its state-dict prefix.
-GROWABLE = {"context_blocks": "joints.context.", "backbone_blocks": "blocks.", "global_context": "joints.embedding."}
+GROWABLE = {"context_blocks": "joints.context.", "backbone_blocks": "blocks.", "global_context": "joints.embedding.",
+            "refine_blocks": "joints.refine."}
 #: The growable parts a run may also lengthen: a new residual block goes after those there, at its
-#: identity start. (The context path may not: its zero-start output convolution comes last.)
+#: identity start. (The context path and the refinement stage may not: their zero-start output
+#: convolutions come last.)
 APPENDABLE = ("backbone_blocks",)
 
 
@@ -228,7 +241,7 @@ class JointBranch(nn.Module):
     """
 
     def __init__(self, channels: tuple[int, ...], width: int = JOINT_BRANCH_WIDTH, context_blocks: int = 0,
-                 embedding: int = 0) -> None:
+                 embedding: int = 0, refine_blocks: int = 0) -> None:
         super().__init__()
         self.laterals = nn.ModuleList(nn.Conv2d(c, width, 1) for c in channels)
         self.embedding = None
@@ -246,6 +259,15 @@ class JointBranch(nn.Module):
                   for i in range(context_blocks)), out)
         self.mix = nn.Sequential(_conv_bn(width, width), _conv_bn(width, width))
         self.heatmaps = nn.Conv2d(width, NUM_JOINTS, 1)
+        self.refine = None
+        if refine_blocks > 0:
+            out = nn.Conv2d(width, NUM_JOINTS, 1)
+            nn.init.zeros_(out.weight)
+            nn.init.zeros_(out.bias)
+            self.refine = nn.Sequential(
+                _conv_bn(width + NUM_JOINTS, width, kernel=1),
+                *(_conv_bn(width, width, dilation=REFINE_DILATIONS[i % len(REFINE_DILATIONS)])
+                  for i in range(refine_blocks)), out)
 
     def forward(self, maps: list[torch.Tensor], embedding: torch.Tensor | None = None) -> torch.Tensor:
         def resize(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
@@ -257,7 +279,11 @@ class JointBranch(nn.Module):
             x = x + resize(self.context(middle + resize(deep, middle)), shallow)
         if self.embedding is not None:
             x = x + self.embedding(embedding)[:, :, None, None]
-        return self.heatmaps(self.mix(x))
+        x = self.mix(x)
+        scores = self.heatmaps(x)
+        if self.refine is not None:
+            scores = scores + self.refine(torch.cat([x, scores], dim=1))
+        return scores
 
 
 class PoseNet(nn.Module):
@@ -275,15 +301,15 @@ class PoseNet(nn.Module):
     """
 
     def __init__(self, arch: str, head: str, num_classes: int, context_blocks: int = 0,
-                 backbone_blocks: int = 0, global_context: int = 0) -> None:
+                 backbone_blocks: int = 0, global_context: int = 0, refine_blocks: int = 0) -> None:
         super().__init__()
         if arch not in ARCHS:
             raise ValueError(f"unknown architecture {arch!r}; choose one of {ARCHS}")
         if head not in HEADS:
             raise ValueError(f"unknown head {head!r}; choose one of {HEADS}")
-        if (context_blocks or global_context) and head != "hybrid":
-            raise ValueError(f"the context path and the global context belong to the hybrid head's 2D branch, "
-                             f"not to a {head!r} head")
+        if (context_blocks or global_context or refine_blocks) and head != "hybrid":
+            raise ValueError(f"the context path, the global context and the refinement stage belong to the "
+                             f"hybrid head's 2D branch, not to a {head!r} head")
         self.arch, self.head_type, self.num_classes = arch, head, num_classes
         self.normalise = Normalise()
         self.features, width = _alexnet_features() if arch == "alexnet" else _compact_features()
@@ -292,7 +318,8 @@ class PoseNet(nn.Module):
                                      for i, c in TAPS[arch]} if backbone_blocks else {})
         self.taps = tuple(i for i, _ in TAPS[arch]) if head == "hybrid" else ()
         self.joints = JointBranch(tuple(c for _, c in TAPS[arch]), context_blocks=context_blocks,
-                                  embedding=width if global_context else 0) if head == "hybrid" else None
+                                  embedding=width if global_context else 0,
+                                  refine_blocks=refine_blocks) if head == "hybrid" else None
 
     def forward(self, image: torch.Tensor, heatmaps: bool = False
                 ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor | None]:
@@ -321,7 +348,7 @@ def split_hybrid(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def build_model(arch: str, head: str = "classifier", num_classes: int = 5000, context_blocks: int = 0,
-                backbone_blocks: int = 0, global_context: int = 0) -> PoseNet:
+                backbone_blocks: int = 0, global_context: int = 0, refine_blocks: int = 0) -> PoseNet:
     """The one constructor of every model (see the module docstring).
 
     ``compact`` keeps its convolution weights channels-last: oneDNN's CPU
@@ -330,7 +357,7 @@ def build_model(arch: str, head: str = "classifier", num_classes: int = 5000, co
     normalisation it trained slower channels-last. The layout changes no value
     beyond float rounding, and checkpoints load into either layout.
     """
-    net = PoseNet(arch, head, num_classes, context_blocks, backbone_blocks, global_context)
+    net = PoseNet(arch, head, num_classes, context_blocks, backbone_blocks, global_context, refine_blocks)
     return net.to(memory_format=torch.channels_last) if arch == "compact" else net
 
 

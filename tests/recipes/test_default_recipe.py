@@ -172,17 +172,24 @@ def test_the_sweep_is_a_step_of_its_own_and_its_candidates_are_named_once():
         {k: c[k] for k in ("arch", "num_classes")} for c in cfg["sweep"]["candidates"]]
 
 
-@pytest.mark.parametrize("after,shipped,rounds,attempt,average", [
-    (29.5, True, 0, 1, False), (31.5, False, 0, 1, False), (29.5, True, 2, 1, False), (29.5, True, 2, 3, False),
-    (30.995, False, 0, 1, False), (29.5, True, 0, 1, True), (31.5, False, 2, 1, True)])
+@pytest.mark.parametrize("after,shipped,rounds,attempt,average,grows", [
+    (29.5, True, 0, 1, False, False), (31.5, False, 0, 1, False, False), (29.5, True, 2, 1, False, False),
+    (29.5, True, 2, 3, False, False), (30.995, False, 0, 1, False, False), (29.5, True, 0, 1, True, False),
+    (31.5, False, 2, 1, True, False), (29.5, True, 0, 1, True, True)])
 def test_extend_trains_the_shipped_model_further_and_ships_it_only_when_better(tmp_path, monkeypatch, after,
-                                                                               shipped, rounds, attempt, average):
+                                                                               shipped, rounds, attempt, average,
+                                                                               grows):
     from services.synth.local import build_parser as synth_parser
+    from services.train.models import GROWABLE
 
     cfg = json.loads(recipe.CONFIG.read_text())
     cfg["extend"] = {**cfg["extend"], "average_with_start": average}
     model_dir = tmp_path / "models" / "default"
     model_dir.mkdir(parents=True)
+    # The shipped weights have the parts the config asks for, or (grows) no context path yet.
+    parts = {part: cfg["extend"].get(part, 0) for part in GROWABLE} | ({"context_blocks": 0} if grows else {})
+    torch.save({"format": fit_module.CHECKPOINT_FORMAT, **parts}, model_dir / "weights.pt")
+    average = average and not grows  # a grown network has no start of its own shape to average with
     key = "lsp:lspet/onnx:the-model"
     card = {"id": "the-model", "version": "abc123", "metrics": {key: {"pose_2d_px": {"top1": {"all": 31.0}}}},
             "training": {"reproduce": ["python -m recipes.default.recipe all",
@@ -238,6 +245,7 @@ def test_extend_trains_the_shipped_model_further_and_ships_it_only_when_better(t
     assert tune["context_blocks"] == cfg["extend"]["context_blocks"] > 0  # grown onto the shipped network
     assert tune["backbone_blocks"] == cfg["extend"]["backbone_blocks"] > 0
     assert tune["global_context"] == cfg["extend"]["global_context"] == 1
+    assert tune["refine_blocks"] == cfg["extend"]["refine_blocks"] > 0
     assert tune["shift_jitter"] == cfg["extend"]["shift_jitter"] > 0
     # New augmentation draws each round: the lifted photos keep their sample ids from round to round.
     assert tune["seed"] == cfg["extend"]["seed"] + offset

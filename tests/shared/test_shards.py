@@ -92,6 +92,17 @@ def test_manifest(tmp_path):
     assert len(m["shards"][0]["sha256"]) == 64
 
 
+def test_finished_manifest_only_for_the_same_spec_with_every_shard_there(tmp_path):
+    p = tmp_path / "shard-00000.tar"
+    assert shards.finished_manifest(tmp_path, {"seed": 1}) is None  # nothing written yet
+    _write(p)
+    m = shards.write_manifest(tmp_path, {"seed": 1}, {"images": 3}, [p], "0.1.0")
+    assert shards.finished_manifest(tmp_path, {"seed": 1}) == m
+    assert shards.finished_manifest(tmp_path, {"seed": 2}) is None
+    p.unlink()
+    assert shards.finished_manifest(tmp_path, {"seed": 1}) is None
+
+
 @pytest.mark.parametrize("chunk,expected", [(0, (0, 8)), (1, (8, 16)), (2, (16, 20))])
 def test_chunk_range_covers_one_shard(chunk, expected):
     assert shards.chunk_range(chunk, shard_size=8, total=20) == expected

@@ -12,13 +12,16 @@ from shared.modelcard import OUTPUT_NAMES, WEIGHTS_NAME, load_model_card
 from shared.skeleton import JOINTS
 
 
-def _graph(arch, head, k=7, seed=0, flip=False, context_blocks=0, backbone_blocks=0, global_context=0):
+def _graph(arch, head, k=7, seed=0, flip=False, context_blocks=0, backbone_blocks=0, global_context=0,
+           refine_blocks=0):
     torch.manual_seed(seed)
-    net = build_model(arch, head, k, context_blocks, backbone_blocks, global_context).eval()
+    net = build_model(arch, head, k, context_blocks, backbone_blocks, global_context, refine_blocks).eval()
     if context_blocks:  # a trained path, not its zero start
         torch.nn.init.normal_(net.joints.context[-1].weight, std=0.1)
     if global_context:
         torch.nn.init.normal_(net.joints.embedding.weight, std=0.1)
+    if refine_blocks:
+        torch.nn.init.normal_(net.joints.refine[-1].weight, std=0.1)
     for block in net.blocks.values():  # trained blocks, not the identity
         for residual in block:
             torch.nn.init.normal_(residual.body[-1].weight, std=0.1)
@@ -27,16 +30,19 @@ def _graph(arch, head, k=7, seed=0, flip=False, context_blocks=0, backbone_block
     return ExportGraph(net, torch.randn(k, 14, 3) * 300, torch.rand(k, 14, 2) * 220, top_k=50, flip=flip)
 
 
-@pytest.mark.parametrize("arch,head,flip,context_blocks,backbone_blocks,global_context", [
-    ("compact", "classifier", False, 0, 0, 0), ("compact", "regressor", False, 0, 0, 0),
-    ("compact", "hybrid", False, 0, 0, 0), ("alexnet", "classifier", False, 0, 0, 0),
-    ("alexnet", "regressor", False, 0, 0, 0), ("alexnet", "hybrid", False, 0, 0, 0),
-    ("compact", "classifier", True, 0, 0, 0), ("compact", "hybrid", True, 0, 0, 0), ("compact", "hybrid", True, 3, 0, 0),
-    ("alexnet", "hybrid", False, 3, 0, 0), ("compact", "hybrid", True, 3, 1, 0), ("compact", "regressor", False, 0, 2, 0),
-    ("compact", "hybrid", True, 3, 2, 1)])
-def test_onnx_and_torch_agree(tmp_path, arch, head, flip, context_blocks, backbone_blocks, global_context):
+@pytest.mark.parametrize("arch,head,flip,context_blocks,backbone_blocks,global_context,refine_blocks", [
+    ("compact", "classifier", False, 0, 0, 0, 0), ("compact", "regressor", False, 0, 0, 0, 0),
+    ("compact", "hybrid", False, 0, 0, 0, 0), ("alexnet", "classifier", False, 0, 0, 0, 0),
+    ("alexnet", "regressor", False, 0, 0, 0, 0), ("alexnet", "hybrid", False, 0, 0, 0, 0),
+    ("compact", "classifier", True, 0, 0, 0, 0), ("compact", "hybrid", True, 0, 0, 0, 0),
+    ("compact", "hybrid", True, 3, 0, 0, 0), ("alexnet", "hybrid", False, 3, 0, 0, 0),
+    ("compact", "hybrid", True, 3, 1, 0, 0), ("compact", "regressor", False, 0, 2, 0, 0),
+    ("compact", "hybrid", True, 3, 2, 1, 0), ("compact", "hybrid", False, 0, 0, 0, 3),
+    ("compact", "hybrid", True, 3, 2, 1, 3)])
+def test_onnx_and_torch_agree(tmp_path, arch, head, flip, context_blocks, backbone_blocks, global_context,
+                              refine_blocks):
     graph = _graph(arch, head, flip=flip, context_blocks=context_blocks, backbone_blocks=backbone_blocks,
-                   global_context=global_context).eval()
+                   global_context=global_context, refine_blocks=refine_blocks).eval()
     export_onnx(graph, tmp_path / "model.onnx")
     session = ort.InferenceSession(str(tmp_path / "model.onnx"), providers=["CPUExecutionProvider"])
     assert [o.name for o in session.get_outputs()] == list(OUTPUT_NAMES)

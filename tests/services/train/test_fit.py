@@ -128,37 +128,43 @@ def test_init_from_starts_from_the_run_weights_and_classes(trained_run, toy_shar
         fit(toy_settings(toy_shards, tmp_path / "bad2", init_from=tmp_path / "nothing"))
 
 
-def test_a_run_grows_a_context_path_and_backbone_blocks_onto_a_network_with_fewer(toy_shards, tmp_path):
+def test_a_run_grows_a_context_path_backbone_blocks_and_a_refinement_onto_a_network_with_fewer(toy_shards, tmp_path):
     from services.train.models import GROWABLE
 
     base = fit(toy_settings(toy_shards, tmp_path / "base", head="hybrid", max_steps=4))
     # lr ~ 0: the weights it had stay, and the new parts are there at their identity start.
     fit(toy_settings(toy_shards, tmp_path / "still", head="hybrid", context_blocks=2, backbone_blocks=1,
-                     global_context=1, init_from=base.run_dir, lr=1e-12, max_steps=1, weight_decay=0.0))
+                     global_context=1, refine_blocks=2, init_from=base.run_dir, lr=1e-12, max_steps=1,
+                     weight_decay=0.0))
     init, still = load_checkpoint(base.run_dir), load_checkpoint(tmp_path / "still")
-    assert (still["context_blocks"], still["backbone_blocks"], still["global_context"]) == (2, 1, 1)
-    assert (init["context_blocks"], init["backbone_blocks"], init["global_context"]) == (0, 0, 0)
+    assert [still[part] for part in GROWABLE] == [2, 1, 1, 2] and [init[part] for part in GROWABLE] == [0] * 4
     new = [k for k in still["model"] if k not in init["model"]]
     assert {k.split(".")[0] for k in new} == {"joints", "blocks"}
     assert all(k.startswith(tuple(GROWABLE.values())) for k in new)
     for name in (n for n in init["model"] if "running_" not in n and "num_batches" not in n):
         torch.testing.assert_close(still["model"][name], init["model"][name], rtol=1e-5, atol=1e-6, msg=name)
     out, embedding = GROWABLE["context_blocks"] + "2.weight", GROWABLE["global_context"] + "weight"
+    refined = GROWABLE["refine_blocks"] + "3.weight"  # the refinement's output, after its 1x1 and 2 dilated
     gains = [k for k in new if k.startswith("blocks.") and k.endswith("body.2.weight")]  # each block's last BN
-    assert len(gains) == 3 and all(still["model"][k].abs().max() < 1e-9 for k in [out, embedding, *gains])
-    # At a real lr the path and the embedding's map learn.
+    assert len(gains) == 3 and all(still["model"][k].abs().max() < 1e-9 for k in [out, embedding, refined, *gains])
+    # At a real lr the path, the embedding's map and the refinement learn.
     grown = fit(toy_settings(toy_shards, tmp_path / "grown", head="hybrid", context_blocks=2, global_context=1,
-                             init_from=base.run_dir, max_steps=4))
-    assert all(load_checkpoint(grown.checkpoint)["model"][k].abs().max() > 1e-4 for k in (out, embedding))
+                             refine_blocks=2, init_from=base.run_dir, max_steps=4))
+    assert all(load_checkpoint(grown.checkpoint)["model"][k].abs().max() > 1e-4 for k in (out, embedding, refined))
     # A path is grown from none, never reshaped; a resumed run keeps its own.
     with pytest.raises(InvalidInputError, match="context_blocks 2 but this run asks for 3"):
         fit(toy_settings(toy_shards, tmp_path / "reshaped", head="hybrid", context_blocks=3, global_context=1,
-                         init_from=grown.run_dir))
+                         refine_blocks=2, init_from=grown.run_dir))
     with pytest.raises(InvalidInputError, match="global_context 1 but this run asks for 0"):
-        fit(toy_settings(toy_shards, tmp_path / "dropped", head="hybrid", context_blocks=2, init_from=grown.run_dir))
+        fit(toy_settings(toy_shards, tmp_path / "dropped", head="hybrid", context_blocks=2, refine_blocks=2,
+                         init_from=grown.run_dir))
+    with pytest.raises(InvalidInputError, match="refine_blocks 2 but this run asks for 1"):
+        fit(toy_settings(toy_shards, tmp_path / "shortened", head="hybrid", context_blocks=2, global_context=1,
+                         refine_blocks=1, init_from=grown.run_dir))
     # Backbone blocks may be appended after those there (each at its identity start), not taken away.
     fit(toy_settings(toy_shards, tmp_path / "deeper", head="hybrid", context_blocks=2, backbone_blocks=3,
-                     global_context=1, init_from=tmp_path / "still", lr=1e-12, max_steps=1, weight_decay=0.0))
+                     global_context=1, refine_blocks=2, init_from=tmp_path / "still", lr=1e-12, max_steps=1,
+                     weight_decay=0.0))
     deeper = load_checkpoint(tmp_path / "deeper")
     appended = sorted(k for k in deeper["model"] if k not in still["model"])
     assert {k.split(".")[2] for k in appended} == {"1", "2"}  # blocks.TAP.INDEX...: after block 0
@@ -177,6 +183,8 @@ def test_a_run_grows_a_context_path_and_backbone_blocks_onto_a_network_with_fewe
         toy_settings(toy_shards, tmp_path / "classifier", head="classifier", context_blocks=2)
     with pytest.raises(ValidationError, match="global_context belongs to the hybrid"):
         toy_settings(toy_shards, tmp_path / "classifier", head="classifier", global_context=1)
+    with pytest.raises(ValidationError, match="refine_blocks belongs to the hybrid"):
+        toy_settings(toy_shards, tmp_path / "classifier", head="classifier", refine_blocks=1)
 
 
 def test_one_hot_soft_targets_train_exactly_like_hard_labels(toy_shards, tmp_path):

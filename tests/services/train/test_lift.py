@@ -106,7 +106,7 @@ def test_lift_reads_the_classes_of_a_checkpoint_file_like_those_of_its_run(train
     assert a["counts"] == b["counts"]
 
 
-def test_lift_fix_sides_swaps_the_groups_the_model_answers_swapped(trained_run, tmp_path):
+def test_lift_fix_sides_swaps_the_groups_the_model_answers_swapped(trained_run, tmp_path, monkeypatch):
     from services.train.evaluate import OnnxPredictor, crop_pool_entries
     from services.train.export import export_model
     from shared.metrics import side_swap_gain
@@ -140,5 +140,11 @@ def test_lift_fix_sides_swaps_the_groups_the_model_answers_swapped(trained_run, 
             gt, v = swap_sides(gt, g), swap_sides(v, g, axis=-1)
         assert label["visibility"] == v.astype(int).tolist()
         np.testing.assert_allclose(np.asarray(label["pose_2d"])[v], gt[v], atol=1e-3)
+    # A rerun of the finished lift answers its manifest without asking the model again.
+    def no_model_pass(*args, **kwargs):
+        raise AssertionError("a finished lift asked the model again")
+    monkeypatch.setattr(lift, "sides_to_swap", no_model_pass)
+    assert lift.lift([("lsp", SAMPLE)], run_dir, tmp_path / "lifted", shard_size=100,
+                     fix_sides=model, fix_sides_px=margin) == manifest
     with pytest.raises(InvalidInputError, match="fix-sides-px"):
         lift.lift([("lsp", SAMPLE)], run_dir, tmp_path / "bad", fix_sides=model, fix_sides_px=0.0)

@@ -80,6 +80,34 @@ def test_the_global_context_starts_at_zero_and_adds_a_linear_map_of_the_embeddin
     assert moved[:, :9].abs().max() == 0 and moved[:, 9:].abs().max() > 1e-3
 
 
+def test_a_refinement_stage_starts_at_zero_and_then_moves_the_2d_pose_from_the_first_stage_scores():
+    torch.manual_seed(0)
+    plain = models.build_model("compact", "hybrid", 9).eval()
+    grown = models.build_model("compact", "hybrid", 9, refine_blocks=3).eval()
+    missing, unexpected = grown.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and missing and all(k.startswith(models.GROWABLE["refine_blocks"]) for k in missing)
+    # A 1x1 convolution (64 + 14 -> 64, no bias) with batch norm, 3 dilated 3x3 convolutions 64 -> 64 with
+    # batch norm, and the 1x1 output 64 -> 14 with its bias.
+    w, j = models.JOINT_BRANCH_WIDTH, 14
+    n_extra = sum(p.numel() for p in grown.parameters()) - sum(p.numel() for p in plain.parameters())
+    assert n_extra == (w + j) * w + 2 * w + 3 * (w * w * 9 + 2 * w) + w * j + j
+    convs = [m for m in grown.joints.refine.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert [c.dilation[0] for c in convs] == [1, 2, 4, 8, 1] and [c.padding[0] for c in convs] == [0, 2, 4, 8, 0]
+    x = torch.rand(2, 3, 220, 220) * 255
+    with torch.no_grad():
+        torch.testing.assert_close(grown(x), plain(x), rtol=0, atol=0)
+        _, first = plain(x, heatmaps=True)
+        # Known answer: with the output's weights still zero, its bias alone is added to every cell of
+        # each joint's first-stage scores.
+        torch.nn.init.normal_(convs[-1].bias, std=1.0)
+        _, refined = grown(x, heatmaps=True)
+        torch.testing.assert_close(refined, first + convs[-1].bias[None, :, None, None], rtol=1e-5, atol=1e-5)
+        torch.nn.init.normal_(convs[-1].weight, std=1.0)
+        moved = grown(x) - plain(x)
+    # The logits stay; the 2D pose moves.
+    assert moved[:, :9].abs().max() == 0 and moved[:, 9:].abs().max() > 1e-3
+
+
 @pytest.mark.parametrize("arch,head", [("compact", "hybrid"), ("compact", "regressor"), ("alexnet", "classifier")])
 def test_backbone_blocks_start_as_the_identity_and_then_change_every_output(arch, head):
     torch.manual_seed(0)
@@ -145,6 +173,8 @@ def test_unknown_architecture_or_head_is_refused():
         models.build_model("compact", "classifier", 3, context_blocks=1)
     with pytest.raises(ValueError, match="hybrid"):
         models.build_model("compact", "regressor", 3, global_context=1)
+    with pytest.raises(ValueError, match="hybrid"):
+        models.build_model("compact", "classifier", 3, refine_blocks=1)
 
 
 def test_export_graph_sorts_scores_and_gathers_class_means():
