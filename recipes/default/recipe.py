@@ -309,7 +309,7 @@ def extend(cfg: dict, root: Path, attempt: int = 1) -> dict:
     lifted with the model's own classes, and a run of ``finetune``'s settings with the other ``extend``
     fields over them (its ``seed`` plus one per earlier round too: augmentation is drawn from (seed, epoch,
     sample id) and the lifted photos keep their ids, so one seed would replay the same augmented copies
-    every round; a new warm-up and cosine decay; ``context_blocks``, ``backbone_blocks`` and
+    every round; a new warm-up and cosine decay; ``context_blocks``, ``backbone_blocks``,
     ``global_context`` and ``refine_blocks`` grow the network a context path, residual blocks, the 2D
     branch's view of the embedding and its refinement stage the first time they appear, and more
     residual blocks when raised; ``fix_sides_px``: the lift swaps the
@@ -317,7 +317,7 @@ def extend(cfg: dict, root: Path, attempt: int = 1) -> dict:
     many px, ``services.train.lift``).
     With ``average_with_start`` the round's outcome is the mean of the run's weights and the starting
     model's (``services.train.average``; the run alone is measured too, in eval-run.json), else the run;
-    a round that grows the network is not averaged (its start has not the new parts).
+    a round that grows the network is not averaged (its start lacks the new parts).
     The outcome is exported with its weights and measured on the held-out photos with the mean pose beside
     it; it replaces models/default when its 13-joint top-1 error is below the shipped card's by more than
     ``min_gain_px`` (default 0: any gain; a shipped model adds its megabytes to the repository), and its
