@@ -231,6 +231,19 @@ def unmirror_heatmaps(heatmaps: torch.Tensor) -> torch.Tensor:
 FLIP_SHIFT_PX = (-0.5, 0.0)
 
 
+def _zero_start(layer: nn.Module) -> nn.Module:
+    """``layer`` (a convolution or a linear map) with its weights and bias at zero: the output of a part
+    grown onto a trained branch, so that the grown network starts as exactly the one it grew from."""
+    nn.init.zeros_(layer.weight)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+def _dilated(width: int, n: int, dilations: tuple[int, ...]) -> list[nn.Module]:
+    """n 3x3 convolutions ``width`` -> ``width`` with batch norm and ReLU, dilated by ``dilations`` in turn."""
+    return [_conv_bn(width, width, dilation=dilations[i % len(dilations)]) for i in range(n)]
+
+
 class JointBranch(nn.Module):
     """The hybrid head's 2D branch (module docstring).
 
@@ -244,30 +257,18 @@ class JointBranch(nn.Module):
                  embedding: int = 0, refine_blocks: int = 0) -> None:
         super().__init__()
         self.laterals = nn.ModuleList(nn.Conv2d(c, width, 1) for c in channels)
-        self.embedding = None
-        if embedding > 0:
-            self.embedding = nn.Linear(embedding, width)
-            nn.init.zeros_(self.embedding.weight)
-            nn.init.zeros_(self.embedding.bias)
+        self.embedding = _zero_start(nn.Linear(embedding, width)) if embedding > 0 else None
         self.context = None
         if context_blocks > 0:
-            out = nn.Conv2d(width, width, 1)
-            nn.init.zeros_(out.weight)
-            nn.init.zeros_(out.bias)
-            self.context = nn.Sequential(
-                *(_conv_bn(width, width, dilation=CONTEXT_DILATIONS[i % len(CONTEXT_DILATIONS)])
-                  for i in range(context_blocks)), out)
+            out = _zero_start(nn.Conv2d(width, width, 1))  # made first, as since round 2 (the seeded draws)
+            self.context = nn.Sequential(*_dilated(width, context_blocks, CONTEXT_DILATIONS), out)
         self.mix = nn.Sequential(_conv_bn(width, width), _conv_bn(width, width))
         self.heatmaps = nn.Conv2d(width, NUM_JOINTS, 1)
         self.refine = None
         if refine_blocks > 0:
-            out = nn.Conv2d(width, NUM_JOINTS, 1)
-            nn.init.zeros_(out.weight)
-            nn.init.zeros_(out.bias)
-            self.refine = nn.Sequential(
-                _conv_bn(width + NUM_JOINTS, width, kernel=1),
-                *(_conv_bn(width, width, dilation=REFINE_DILATIONS[i % len(REFINE_DILATIONS)])
-                  for i in range(refine_blocks)), out)
+            out = _zero_start(nn.Conv2d(width, NUM_JOINTS, 1))
+            self.refine = nn.Sequential(_conv_bn(width + NUM_JOINTS, width, kernel=1),
+                                        *_dilated(width, refine_blocks, REFINE_DILATIONS), out)
 
     def forward(self, maps: list[torch.Tensor], embedding: torch.Tensor | None = None) -> torch.Tensor:
         def resize(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:

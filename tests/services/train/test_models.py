@@ -35,12 +35,19 @@ def test_compact_is_channels_last_and_computes_what_a_contiguous_copy_does():
     assert all(m.weight.is_contiguous() for m in alexnet.modules() if isinstance(m, torch.nn.Conv2d))
 
 
-def test_a_context_path_starts_at_zero_and_then_changes_the_2d_pose():
+def grow(part, size, arch="compact", head="hybrid"):
+    """(plain, grown): a network, and one with the growable ``part`` of ``size`` given the plain one's
+    weights; the weights the plain one lacks are all the part's."""
     torch.manual_seed(0)
-    plain = models.build_model("compact", "hybrid", 9).eval()
-    grown = models.build_model("compact", "hybrid", 9, context_blocks=4).eval()
+    plain = models.build_model(arch, head, 9).eval()
+    grown = models.build_model(arch, head, 9, **{part: size}).eval()
     missing, unexpected = grown.load_state_dict(plain.state_dict(), strict=False)
-    assert not unexpected and missing and all(k.startswith(models.GROWABLE["context_blocks"]) for k in missing)
+    assert not unexpected and missing and all(k.startswith(models.GROWABLE[part]) for k in missing)
+    return plain, grown
+
+
+def test_a_context_path_starts_at_zero_and_then_changes_the_2d_pose():
+    plain, grown = grow("context_blocks", 4)
     # 4 dilated 3x3 convolutions 64 -> 64 with batch norm, and the 1x1 output with its bias.
     assert len(list(grown.parameters())) - len(list(plain.parameters())) == 4 * 3 + 2
     n_extra = sum(p.numel() for p in grown.parameters()) - sum(p.numel() for p in plain.parameters())
@@ -58,11 +65,7 @@ def test_a_context_path_starts_at_zero_and_then_changes_the_2d_pose():
 
 @pytest.mark.parametrize("arch", ["compact", "alexnet"])
 def test_the_global_context_starts_at_zero_and_adds_a_linear_map_of_the_embedding_at_every_cell(arch):
-    torch.manual_seed(0)
-    plain = models.build_model(arch, "hybrid", 9).eval()
-    grown = models.build_model(arch, "hybrid", 9, global_context=1).eval()
-    missing, unexpected = grown.load_state_dict(plain.state_dict(), strict=False)
-    assert not unexpected and sorted(missing) == [models.GROWABLE["global_context"] + p for p in ("bias", "weight")]
+    plain, grown = grow("global_context", 1, arch)
     width = plain.output.in_features  # the embedding the logits come from: 256 (compact), 4096 (alexnet)
     n_extra = sum(p.numel() for p in grown.parameters()) - sum(p.numel() for p in plain.parameters())
     assert n_extra == width * models.JOINT_BRANCH_WIDTH + models.JOINT_BRANCH_WIDTH
@@ -81,11 +84,7 @@ def test_the_global_context_starts_at_zero_and_adds_a_linear_map_of_the_embeddin
 
 
 def test_a_refinement_stage_starts_at_zero_and_then_moves_the_2d_pose_from_the_first_stage_scores():
-    torch.manual_seed(0)
-    plain = models.build_model("compact", "hybrid", 9).eval()
-    grown = models.build_model("compact", "hybrid", 9, refine_blocks=3).eval()
-    missing, unexpected = grown.load_state_dict(plain.state_dict(), strict=False)
-    assert not unexpected and missing and all(k.startswith(models.GROWABLE["refine_blocks"]) for k in missing)
+    plain, grown = grow("refine_blocks", 3)
     # A 1x1 convolution (64 + 14 -> 64, no bias) with batch norm, 3 dilated 3x3 convolutions 64 -> 64 with
     # batch norm, and the 1x1 output 64 -> 14 with its bias.
     w, j = models.JOINT_BRANCH_WIDTH, 14
@@ -110,11 +109,7 @@ def test_a_refinement_stage_starts_at_zero_and_then_moves_the_2d_pose_from_the_f
 
 @pytest.mark.parametrize("arch,head", [("compact", "hybrid"), ("compact", "regressor"), ("alexnet", "classifier")])
 def test_backbone_blocks_start_as_the_identity_and_then_change_every_output(arch, head):
-    torch.manual_seed(0)
-    plain = models.build_model(arch, head, 9).eval()
-    grown = models.build_model(arch, head, 9, backbone_blocks=2).eval()
-    missing, unexpected = grown.load_state_dict(plain.state_dict(), strict=False)
-    assert not unexpected and missing and all(k.startswith(models.GROWABLE["backbone_blocks"]) for k in missing)
+    plain, grown = grow("backbone_blocks", 2, arch, head)
     # Two blocks after each tapped layer, each two 3x3 convolutions C -> C (no bias) with batch norm.
     channels = [c for _, c in models.TAPS[arch]]
     n_extra = sum(p.numel() for p in grown.parameters()) - sum(p.numel() for p in plain.parameters())
