@@ -260,7 +260,7 @@ class JointBranch(nn.Module):
         self.embedding = _zero_start(nn.Linear(embedding, width)) if embedding > 0 else None
         self.context = None
         if context_blocks > 0:
-            out = _zero_start(nn.Conv2d(width, width, 1))  # made first, as since round 2 (the seeded draws)
+            out = _zero_start(nn.Conv2d(width, width, 1))  # made first, as always: the same seeded weights
             self.context = nn.Sequential(*_dilated(width, context_blocks, CONTEXT_DILATIONS), out)
         self.mix = nn.Sequential(_conv_bn(width, width), _conv_bn(width, width))
         self.heatmaps = nn.Conv2d(width, NUM_JOINTS, 1)
