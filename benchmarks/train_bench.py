@@ -5,6 +5,8 @@
     python benchmarks/train_bench.py --archs compact --precision fp32 bf16
     python benchmarks/train_bench.py --archs compact --context-blocks 0 3
     python benchmarks/train_bench.py --archs compact --context-blocks 3 --backbone-blocks 0 1
+    python benchmarks/train_bench.py --archs compact --context-blocks 3 --backbone-blocks 2 \
+        --global-context 1 --refine-blocks 0 3
 
 Per (architecture, head):
 - training images/s: AdamW steps (forward, loss, backward, update) on
@@ -12,10 +14,11 @@ Per (architecture, head):
   One column per --precision (``Settings.precision``: fp32, or the forward
   pass under bfloat16 autocast; bf16 is fast only where the CPU has
   AVX-512 BF16 or AMX, which the header line reports).
-- ``--context-blocks``: the hybrid head once per number of context blocks in
-  its 2D branch (``models``; row ``hybrid+cN``); ``--backbone-blocks``: every
-  head once per number of residual blocks after each tapped backbone layer
-  (row suffix ``+bM``), crossed with the context blocks.
+- the grown parts (``models.GROWABLE``), one row per combination of the
+  values given: ``--context-blocks``, ``--global-context`` and
+  ``--refine-blocks`` for the hybrid head's 2D branch (row suffixes ``+cN``,
+  ``+gN``, ``+rN``), ``--backbone-blocks`` for every head (residual blocks
+  after each tapped backbone layer, ``+bN``).
 - the data path: images/s of ``ShardStream`` decoding and augmenting a toy
   shard set (one process, no DataLoader workers), shared by every model.
 - ONNX inference: ``ExportGraph`` (softmax, top-k, class-mean gather) exported
@@ -28,6 +31,7 @@ Prints a table, then one JSON line (last line of the output).
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import platform
 import sys
@@ -52,6 +56,8 @@ from services.train.models import ExportGraph, build_model  # noqa: E402
 from scripts.toydata import write_toy_shards  # noqa: E402
 
 MODELS = tuple((arch, head) for arch in ("compact", "alexnet") for head in ("classifier", "hybrid", "regressor"))
+#: The grown parts only the hybrid head's 2D branch has (the others' rows keep them at 0).
+BRANCH_PARTS = ("context_blocks", "global_context", "refine_blocks")
 
 
 def train_speed(arch: str, head: str, k: int, batch: int, steps: int, precision: str = "fp32",
@@ -122,6 +128,10 @@ def main() -> None:
                         help="training arithmetic, one column each")
     parser.add_argument("--context-blocks", nargs="+", type=int, default=[0],
                         help="hybrid head: context blocks of its 2D branch, one row each")
+    parser.add_argument("--global-context", nargs="+", type=int, default=[0], choices=[0, 1],
+                        help="hybrid head: whether its 2D branch reads the embedding, one row each")
+    parser.add_argument("--refine-blocks", nargs="+", type=int, default=[0],
+                        help="hybrid head: blocks of its 2D branch's refinement stage, one row each")
     parser.add_argument("--backbone-blocks", nargs="+", type=int, default=[0],
                         help="residual blocks after each tapped backbone layer, one row each")
     args = parser.parse_args()
@@ -133,8 +143,9 @@ def main() -> None:
         for arch, head in MODELS:
             if arch not in args.archs:
                 continue
-            for grown in ({"context_blocks": c, "backbone_blocks": b}
-                          for c in (args.context_blocks if head == "hybrid" else [0]) for b in args.backbone_blocks):
+            values = {part: getattr(args, part) if head == "hybrid" or part not in BRANCH_PARTS else [0]
+                      for part in (*BRANCH_PARTS, "backbone_blocks")}
+            for grown in (dict(zip(values, combo)) for combo in itertools.product(*values.values())):
                 params = sum(p.numel() for p in build_model(arch, head, args.num_classes, **grown).parameters())
                 name = head + "".join(f"+{f[0]}{n}" for f, n in grown.items() if n)
                 row = {"arch": arch, "head": name, **grown, "params_m": round(params / 1e6, 2),
