@@ -49,6 +49,7 @@ if str(REPO) not in sys.path:  # run as a script: make the repo's packages impor
 import onnxruntime as ort  # noqa: E402
 import torch  # noqa: E402
 
+from services.train.config import BRANCH_PARTS  # noqa: E402
 from services.train.data import Augment, ShardStream, resolve_shards  # noqa: E402
 from services.train.export import export_onnx  # noqa: E402
 from services.train.fit import batch_loss, resolve_precision  # noqa: E402
@@ -56,8 +57,6 @@ from services.train.models import ExportGraph, build_model  # noqa: E402
 from scripts.toydata import write_toy_shards  # noqa: E402
 
 MODELS = tuple((arch, head) for arch in ("compact", "alexnet") for head in ("classifier", "hybrid", "regressor"))
-#: The grown parts only the hybrid head's 2D branch has (the others' rows keep them at 0).
-BRANCH_PARTS = ("context_blocks", "global_context", "refine_blocks")
 
 
 def train_speed(arch: str, head: str, k: int, batch: int, steps: int, precision: str = "fp32",

@@ -17,6 +17,8 @@ Head = Literal["classifier", "regressor", "hybrid"]
 Precision = Literal["auto", "fp32", "bf16"]
 #: The hybrid head's default weight of the 2D loss (``Settings.pose_2d_weight``).
 POSE_2D_WEIGHT = 10.0
+#: The growable parts of the hybrid head's 2D branch (``models.GROWABLE``): the other heads have none.
+BRANCH_PARTS = ("context_blocks", "global_context", "refine_blocks")
 
 
 class Settings(BaseSettings):
@@ -100,7 +102,7 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _context_needs_the_hybrid_head(self) -> "Settings":
-        for part in ("context_blocks", "global_context", "refine_blocks"):
+        for part in BRANCH_PARTS:
             if getattr(self, part) and self.head != "hybrid":
                 raise ValueError(f"{part} belongs to the hybrid head's 2D branch, not to a {self.head!r} head")
         return self
