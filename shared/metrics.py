@@ -1,4 +1,4 @@
-"""Pose error metrics: MPJPE, PA-MPJPE, visibility-masked 2D error, groups, best-of-k, side swaps.
+"""Pose error metrics: MPJPE, PA-MPJPE, visibility-masked 2D error, groups, best-of-k, side swaps, profiles.
 
 Pure numpy, arrays in and arrays out. Conventions (DESIGN.md):
 - 3D errors are in millimetres, 2D errors in pixels of the 220x220
@@ -113,6 +113,44 @@ def side_swap_gain(pred: np.ndarray, gt: np.ndarray, visible: np.ndarray, group:
     gain = (pose_2d_error(pred, gt, both) - pose_2d_error(pred, swap_sides(gt, group), both))[:, joints]
     n = np.count_nonzero(~np.isnan(gain), axis=1)
     return np.where(n > 0, np.nansum(gain, axis=1) / np.maximum(n, 1), 0.0)
+
+
+def sides_oracle_error(pred: np.ndarray, gt: np.ndarray, visible: np.ndarray) -> np.ndarray:
+    """Per-joint 2D error once each answer's sides are set right by the annotation.
+
+    pred, gt: (N, 14, 2) px; visible: (N, 14) bool. For each ``SIDE_GROUPS``
+    group in turn, an answer's sides of that group are swapped where
+    ``side_swap_gain`` finds the swap closer to the annotation. Returns (N, 14)
+    px, NaN where not visible: the error that would be left if no left/right
+    confusion counted, the answer's or the annotation's.
+    """
+    chosen = np.array(pred, np.float64)
+    for group in SIDE_GROUPS:
+        swap = side_swap_gain(chosen, gt, visible, group) > 0
+        chosen[swap] = swap_sides(chosen[swap], group)
+    return pose_2d_error(chosen, gt, visible)
+
+
+#: The 2D error (px) over which ``error_profile`` counts a joint as lost rather than off.
+GROSS_ERROR_PX = 40.0
+
+
+def error_profile(errors: np.ndarray, joints: Sequence[int] = EVAL_JOINTS,
+                  gross_px: float = GROSS_ERROR_PX) -> dict[str, float]:
+    """How a NaN-masked (N, 14) per-joint error is spread over the visible pairs among ``joints``.
+
+    Returns {"median", "p90"} px, "gross_share": the share of the pairs off by
+    over ``gross_px``, and "gross_error_share": their share of the summed
+    error (NaN throughout when no pair is visible).
+    """
+    sel = np.asarray(errors, np.float64)[..., list(joints)]
+    sel = sel[~np.isnan(sel)]
+    if not sel.size:
+        return dict.fromkeys(("median", "p90", "gross_share", "gross_error_share"), float("nan"))
+    gross = sel > gross_px
+    total = sel.sum()
+    return {"median": float(np.median(sel)), "p90": float(np.percentile(sel, 90)),
+            "gross_share": float(gross.mean()), "gross_error_share": float(sel[gross].sum() / total) if total else 0.0}
 
 
 def mean_visible_error(errors: np.ndarray, joints: Sequence[int] = EVAL_JOINTS) -> float:

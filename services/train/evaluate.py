@@ -30,7 +30,8 @@ import torch
 
 from shared.camera import CROP_SIZE, apply_affine, box_to_crop_affine, crop_to_box, normalisation_box
 from shared.errors import DataSourceError, InvalidInputError, ShapeError
-from shared.metrics import best_of_k, group_errors, mpjpe, pa_mpjpe, pose_2d_error
+from shared.metrics import (GROSS_ERROR_PX, best_of_k, error_profile, group_errors, mean_visible_error, mpjpe, pa_mpjpe,
+                            pose_2d_error, sides_oracle_error)
 from shared.modelcard import MAX_TOP_K, ONNX_NAME, OUTPUT_NAMES, WEIGHTS_NAME, load_model_card
 from shared.skeleton import COCO_KEYPOINTS, EVAL_JOINTS, JOINT_GROUPS, NUM_JOINTS
 from shared.sources import Pool, coco_to_lsp, pool_image, read_id_list
@@ -197,6 +198,7 @@ class Evaluation:
     def __init__(self, k: int | None = None) -> None:
         self.k = k
         self.err_2d: list[np.ndarray] = []
+        self.sides_oracle: list[np.ndarray] = []
         self.err_2d_oracle: list[np.ndarray] = []
         self.mpjpe: list[np.ndarray] = []
         self.mpjpe_oracle: list[np.ndarray] = []
@@ -217,6 +219,7 @@ class Evaluation:
         # (B, k, 14) per joint per hypothesis.
         e2 = pose_2d_error(p2, np.repeat(gt_2d[:, None], k, 1), np.repeat(visible[:, None], k, 1))
         self.err_2d.append(e2[:, 0])
+        self.sides_oracle.append(sides_oracle_error(p2[:, 0], gt_2d, visible))
         with np.errstate(invalid="ignore"):  # a sample with no visible joint gives NaN (never chosen)
             sel = e2[..., list(EVAL_JOINTS)]
             per_hyp = np.nansum(sel, axis=-1) / np.count_nonzero(~np.isnan(sel), axis=-1)
@@ -239,14 +242,18 @@ class Evaluation:
                  batch["label"].numpy() if with_classes else None)
 
     def summary(self) -> dict:
-        """{"samples", "k", "pose_2d_px": {"top1": groups, "oracle": groups}, and where
-        known "mpjpe_mm", "pa_mpjpe_mm" ({"top1", "oracle"}) and "class_accuracy"}."""
+        """{"samples", "k", "pose_2d_px": {"top1": groups, "oracle": groups}, "pose_2d_profile" (of
+        the top-1 answer: ``error_profile``, and "sides_oracle": its mean error with its sides set
+        right by the annotation, ``sides_oracle_error``), and where known "mpjpe_mm", "pa_mpjpe_mm"
+        ({"top1", "oracle"}) and "class_accuracy"}."""
         n = sum(len(e) for e in self.err_2d)
         result: dict = {"samples": n, "k": self.top_k_seen}
         if n == 0:
             return result
-        result["pose_2d_px"] = {"top1": group_errors(np.concatenate(self.err_2d)),
-                                "oracle": group_errors(np.concatenate(self.err_2d_oracle))}
+        top1 = np.concatenate(self.err_2d)
+        result["pose_2d_px"] = {"top1": group_errors(top1), "oracle": group_errors(np.concatenate(self.err_2d_oracle))}
+        result["pose_2d_profile"] = {**error_profile(top1),
+                                     "sides_oracle": mean_visible_error(np.concatenate(self.sides_oracle))}
         if self.mpjpe:
             result["mpjpe_mm"] = {"top1": float(np.concatenate(self.mpjpe).mean()),
                                   "oracle": float(np.concatenate(self.mpjpe_oracle).mean())}
@@ -369,6 +376,12 @@ def format_table(results: dict[str, dict]) -> str:
             row = f"{labels[name, which]:<{w}}{s.get('samples', 0):>6}  " + "".join(cell(g.get(x)) for x in groups)
             row += cell(s.get("mpjpe_mm", {}).get(which)) + cell(s.get("pa_mpjpe_mm", {}).get(which))
             lines.append(row)
+        if "pose_2d_profile" in s:
+            prof = s["pose_2d_profile"]
+            lines.append(f"{'':<{w}}top-1 2D: median {prof['median']:.2f} px, p90 {prof['p90']:.2f}; "
+                         f"{100 * prof['gross_share']:.1f} % of the joints off by over {GROSS_ERROR_PX:g} px hold "
+                         f"{100 * prof['gross_error_share']:.1f} % of the error; "
+                         f"with its sides set right by the annotation {prof['sides_oracle']:.2f} px")
         if "class_accuracy" in s:
             acc = s["class_accuracy"]
             lines.append(f"{'':<{w}}class accuracy: top-1 {acc['top1']:.3f}, top-{s['k']} {acc['top_k']:.3f}")

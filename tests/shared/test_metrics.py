@@ -101,6 +101,43 @@ def test_side_swap_gain_by_hand():
         assert got == pytest.approx(want)
 
 
+def test_sides_oracle_error_sets_each_group_right_by_the_annotation():
+    r_ankle, l_ankle, r_wrist, l_wrist = (JOINT_INDEX[n] for n in ("r_ankle", "l_ankle", "r_wrist", "l_wrist"))
+    gt = np.zeros((2, 14, 2))
+    gt[:, r_ankle], gt[:, l_ankle] = (0.0, 0.0), (30.0, 40.0)
+    gt[:, r_wrist], gt[:, l_wrist] = (0.0, 100.0), (60.0, 180.0)
+    pred = gt.copy()
+    pred[0, [r_ankle, l_ankle]] = gt[0, [l_ankle, r_ankle]]  # sample 0: legs swapped, arms right
+    pred[0, [r_wrist, l_wrist]] += 3.0                        # ... and the wrists off by (3, 3)
+    pred[1, [r_wrist, l_wrist]] = gt[1, [l_wrist, r_wrist]]  # sample 1: arms swapped
+    pred[1, r_ankle] = (3.0, 4.0)                             # ... and the right ankle 5 px off
+    visible = np.ones((2, 14), bool)
+    err = metrics.sides_oracle_error(pred, gt, visible)
+    want = np.zeros((2, 14))
+    want[0, [r_wrist, l_wrist]] = np.hypot(3.0, 3.0)  # the swap would put them 100 px off: kept
+    want[1, r_ankle] = 5.0                            # swapping the legs would cost 90 px: kept
+    np.testing.assert_allclose(err, want, atol=1e-9)
+    # Never worse than the answer as given, on the pairs that decide it.
+    rng = np.random.default_rng(1)
+    pred, gt = rng.normal(0, 30, (50, 14, 2)), rng.normal(0, 30, (50, 14, 2))
+    both = np.ones((50, 14), bool)
+    assert np.nansum(metrics.sides_oracle_error(pred, gt, both)) <= np.nansum(metrics.pose_2d_error(pred, gt, both))
+
+
+def test_error_profile_by_hand():
+    errors = np.full((2, 14), np.nan)
+    errors[0, :5] = [1.0, 2.0, 3.0, 50.0, 44.0]
+    errors[1, 0] = 100.0
+    errors[1, JOINT_INDEX["neck"]] = 500.0  # not evaluated
+    profile = metrics.error_profile(errors)
+    # Six visible evaluated pairs: 1, 2, 3, 44, 50, 100; three over 40 px, with 194 of the 200 px.
+    assert profile["median"] == pytest.approx(23.5)
+    assert profile["p90"] == pytest.approx(75.0)  # numpy's linear rule: 50 + 0.5 * (100 - 50)
+    assert profile["gross_share"] == pytest.approx(3 / 6)
+    assert profile["gross_error_share"] == pytest.approx(194 / 200)
+    assert np.isnan(metrics.error_profile(np.full((1, 14), np.nan))["median"])
+
+
 def test_best_of_k_picks_the_smallest_in_the_first_k():
     per_hyp = np.array([[3.0, 1.0, 0.5], [np.nan, 2.0, 9.0], [1.0, 2.0, 0.1]])
     np.testing.assert_array_equal(metrics.best_of_k(per_hyp), [2, 1, 2])

@@ -33,6 +33,9 @@ def test_evaluation_known_answer_top1_oracle_and_classes():
     assert s["mpjpe_mm"] == pytest.approx({"top1": 50.0, "oracle": 0.0})
     assert s["pa_mpjpe_mm"]["top1"] == pytest.approx(0.0, abs=1e-6)
     assert s["class_accuracy"] == pytest.approx({"top1": 0.5, "top_k": 1.0})
+    # Every top-1 joint 5 px off, none lost; swapping a side would move joints tens of px off.
+    assert s["pose_2d_profile"] == pytest.approx({"median": 5.0, "p90": 5.0, "gross_share": 0.0,
+                                                  "gross_error_share": 0.0, "sides_oracle": 5.0})
     ev1 = evaluate.Evaluation(k=1)  # the oracle may only pick the first hypothesis
     ev1.add(out, gt_2d, visible, gt_3d)
     assert ev1.summary()["pose_2d_px"]["oracle"]["all"] == pytest.approx(5.0)
