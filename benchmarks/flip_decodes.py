@@ -11,7 +11,7 @@ own answers, with and without the flip, are two of them, from
 ``models.ExportGraph``), and the errors are given over the 13 joints, on each
 half of the photos (file order) and per group as in the paper's Table 4.
 Then the served answer's error profile per joint: mean, median, the share of
-errors over ``GROSS_PX`` and their share of the sum, and how often the other
+errors over ``shared.metrics.GROSS_ERROR_PX`` and their share of the sum, and how often the other
 side's joint lies over ``SWAP_MARGIN_PX`` closer to the answer (a left/right
 swap).
 """
@@ -35,11 +35,10 @@ from services.train.fit import graph_from_checkpoint, load_checkpoint  # noqa: E
 from services.train.models import (FLIP_SHIFT_PX, cell_centres, soft_argmax,  # noqa: E402
                                    unmirror_heatmaps)
 from shared.camera import CROP_SIZE  # noqa: E402
-from shared.metrics import group_errors, pose_2d_error  # noqa: E402
+from shared.metrics import GROSS_ERROR_PX, error_profile, group_errors, pose_2d_error  # noqa: E402
 from shared.skeleton import FLIP_PERM, JOINTS  # noqa: E402
 from shared.sources import load_pool, mirror_pose, read_id_list  # noqa: E402
 
-GROSS_PX = 40.0
 SWAP_MARGIN_PX = 20.0
 TEMPERATURES = (0.7, 0.85, 1.5, 2.0)
 WINDOWS = (1, 3, 6)
@@ -67,16 +66,15 @@ def gaussian_prior(pose_2d: torch.Tensor, sigma_px: float, h: int, w: int) -> to
     return -(du[..., None, :] ** 2 + dv[..., :, None] ** 2) / (2.0 * sigma_px ** 2)
 
 
-def error_profile(errors: np.ndarray, swapped: np.ndarray) -> dict[str, dict[str, float]]:
-    """Per joint, from (N, 14) NaN-masked errors of the answer and of its sides swapped (px):
-    {joint: {"mean", "median", "gross", "gross_share_of_sum", "swap"}} (shares in [0, 1])."""
+def joint_profiles(errors: np.ndarray, swapped: np.ndarray) -> dict[str, dict[str, float]]:
+    """Per joint, from (N, 14) NaN-masked errors of the answer and of its sides swapped (px): its mean and
+    ``shared.metrics.error_profile`` ({"mean", "median", "p90", "gross_share", "gross_error_share"}),
+    and "swap": the share where the other side's joint lies over ``SWAP_MARGIN_PX`` closer (shares in [0, 1])."""
     profile = {}
     for j, name in enumerate(JOINTS):
         seen = ~np.isnan(errors[:, j])
         e, s = errors[seen, j], swapped[seen, j]
-        gross = e > GROSS_PX
-        profile[name] = {"mean": float(e.mean()), "median": float(np.median(e)), "gross": float(gross.mean()),
-                         "gross_share_of_sum": float(e[gross].sum() / e.sum()),
+        profile[name] = {"mean": float(e.mean()), **error_profile(errors, joints=[j]),
                          "swap": float((s < e - SWAP_MARGIN_PX).mean())}
     return profile
 
@@ -138,13 +136,13 @@ def main() -> None:
               + " ".join(f"{r[g]:9.1f}" for g in groups))
 
     served_np = served_2d.numpy()
-    profile = error_profile(pose_2d_error(served_np, gt, visible),
-                            pose_2d_error(served_np[:, list(FLIP_PERM)], gt, visible))
-    print(f"\nthe served answer per joint: mean and median px, share over {GROSS_PX:.0f} px and their share of "
+    profile = joint_profiles(pose_2d_error(served_np, gt, visible),
+                             pose_2d_error(served_np[:, list(FLIP_PERM)], gt, visible))
+    print(f"\nthe served answer per joint: mean and median px, share over {GROSS_ERROR_PX:.0f} px and their share of "
           f"the sum, share where the other side's joint is over {SWAP_MARGIN_PX:.0f} px closer")
     for name, p in profile.items():
-        print(f"{name:11s} {p['mean']:6.1f} {p['median']:6.1f} {100 * p['gross']:6.1f} % "
-              f"{100 * p['gross_share_of_sum']:6.1f} % {100 * p['swap']:6.1f} %")
+        print(f"{name:11s} {p['mean']:6.1f} {p['median']:6.1f} {100 * p['gross_share']:6.1f} % "
+              f"{100 * p['gross_error_share']:6.1f} % {100 * p['swap']:6.1f} %")
     print(json.dumps({"weights": str(args.weights), "decodes": rows, "profile": profile}))
 
 

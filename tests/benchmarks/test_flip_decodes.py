@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.flip_decodes import error_profile, gaussian_prior, windowed_soft_argmax
+from benchmarks.flip_decodes import joint_profiles, gaussian_prior, windowed_soft_argmax
 
 
 def test_the_window_keeps_the_top_cells_neighbourhood_only():
@@ -32,7 +32,7 @@ def test_error_profile_counts_the_visible_errors_of_each_joint():
     errors[:, 5] = [30.0, np.nan, 60.0, 90.0]  # the left ankle hidden in one photo: three errors
     swapped = np.full((4, 14), 500.0)
     swapped[3, 0] = 5.0  # the other side's joint is 95 px closer in one photo
-    p = error_profile(errors, swapped)["r_ankle"]
-    assert p == pytest.approx({"mean": 45.0, "median": 35.0, "gross": 0.5, "gross_share_of_sum": 150.0 / 180.0,
-                               "swap": 0.25})
-    assert error_profile(errors, swapped)["l_ankle"]["mean"] == pytest.approx(60.0)
+    p = joint_profiles(errors, swapped)["r_ankle"]
+    assert p == pytest.approx({"mean": 45.0, "median": 35.0, "p90": 85.0, "gross_share": 0.5,
+                               "gross_error_share": 150.0 / 180.0, "swap": 0.25})
+    assert joint_profiles(errors, swapped)["l_ankle"]["mean"] == pytest.approx(60.0)
