@@ -160,12 +160,13 @@ def main() -> None:
           f"{'native' if native_bf16 else 'no native'} bf16")
     print(f"data path (decode + augment, 1 process): {data_ips:.0f} images/s")
     train_cols = "".join(f"{'train ' + p + ' img/s':>18}" for p in args.precision)
-    head = f"{'model':<22}{'params M':>9}{train_cols}{'onnx MB':>9}{'b1 p50 ms':>10}{'b1 img/s':>10}{'b16 img/s':>10}"
+    w = max([22, *(len(r["arch"] + "/" + r["head"]) + 1 for r in rows)])
+    head = f"{'model':<{w}}{'params M':>9}{train_cols}{'onnx MB':>9}{'b1 p50 ms':>10}{'b1 img/s':>10}{'b16 img/s':>10}"
     print(head)
     print("-" * len(head))
     for r in rows:
         train = "".join(f"{r['train_images_per_s'][p]:>18}" for p in args.precision)
-        print(f"{r['arch'] + '/' + r['head']:<22}{r['params_m']:>9}{train}{r['onnx_mb']:>9}"
+        print(f"{r['arch'] + '/' + r['head']:<{w}}{r['params_m']:>9}{train}{r['onnx_mb']:>9}"
               f"{r['b1_p50_ms']:>10}{r['b1_images_per_s']:>10}{r['b16_images_per_s']:>10}")
     print(json.dumps({"num_classes": args.num_classes, "batch_size": args.batch_size, "threads": args.threads,
                       "native_bf16": native_bf16,
