@@ -1,6 +1,6 @@
 """The default model's recipe: synthesise, fit, evaluate on held-out real photos, export.
 
-    python -m recipes.default.recipe [synth|fit|lift|finetune|eval|export|regressor|all|sweep|extend|park]
+    python -m recipes.default.recipe [synth|fit|lift|finetune|eval|export|regressor|all|sweep|extend|park|reexport]
         [--root DIR] [--attempt N]
 
 Steps:
@@ -30,6 +30,9 @@ Steps:
 - ``park`` (not part of ``all``): an unfinished ``extend`` round kept in the
   repository, in recipes/default/carry/, for ``extend`` in the next checkout
   to continue (``park``).
+- ``reexport`` (not part of ``all``): the shipped weights exported again as
+  the config now serves them (``flip_test``, ``test_zoom``), measured and
+  shipped in place of the old graph (``reexport``).
 
 Every step is resumable: ``synth`` and ``lift`` keep complete shards and
 write the missing ones, ``fit`` and ``finetune`` continue from their last
@@ -166,6 +169,7 @@ REPRODUCE = ["python -m scripts.make_sample_data  # the 500 held-out validation 
              "python -m recipes.default.recipe all  # synth, fit, lift, finetune, eval, export (each step resumable)"]
 #: The card's ``reproduce`` line of each ``extend`` round starts with this.
 EXTEND_COMMAND = "python -m recipes.default.recipe extend"
+REEXPORT_COMMAND = "python -m recipes.default.recipe reexport"
 #: The runs that ``eval`` measures: the synthetic-only run and its fine-tuned successor.
 RUNS = ("train", "finetune")
 
@@ -184,14 +188,16 @@ def card_metrics(root: Path, run_name: str) -> Path:
 
 def export(cfg: dict, checkpoint: Path, out: Path, model_id: str, metrics: Path | None = None,
            refine: bool = True, weights: bool = False) -> None:
-    """Export the run ``checkpoint`` to ``out`` (with the test-time flip when config ``flip_test`` says so);
+    """Export the run ``checkpoint`` to ``out`` (with the test-time flip when config ``flip_test`` says so,
+    and the network's view of the crop's centre enlarged by config ``test_zoom``, default 1: none);
     ``refine=False``: a hybrid run's class means alone (id suffix -class-means); ``weights``: also
     weights.pt, the start for fine-tuning."""
     model_id += "" if refine else "-class-means"
+    zoom = cfg.get("test_zoom", 1.0)
     run([sys.executable, "-m", "services.train", "export", "--checkpoint", str(checkpoint),
          "--out", str(out), "--model-id", model_id, *(["--metrics", str(metrics)] if metrics else []),
          *([] if refine else ["--no-refine"]), *(["--flip-test"] if cfg.get("flip_test") else []),
-         *(["--weights"] if weights else [])])
+         *(["--zoom", str(zoom)] if zoom != 1.0 else []), *(["--weights"] if weights else [])])
 
 
 def export_run(cfg: dict, root: Path, out: Path, run_name: str, refine: bool = True, weights: bool = False) -> None:
@@ -373,6 +379,31 @@ def extend(cfg: dict, root: Path, attempt: int = 1) -> dict:
     return {"from": before, "to": after, "shipped": shipped, **alone}
 
 
+def reexport(cfg: dict, root: Path) -> dict:
+    """The shipped weights exported again under the config's serving options, in place of the old graph.
+
+    What a graph adds to its weights at serving time (config ``flip_test``, ``test_zoom``: the answer
+    stage of ``services.train.models.ExportGraph``) may change while the weights stay: this exports
+    models/default/weights.pt as the config now says into ROOT/reexport-VERSION/model (VERSION: the old
+    graph's), measures it on the held-out photos with the mean pose beside it (eval.json), and ships it to
+    models/default with those metrics, its card's ``reproduce`` the old one plus this step at the commit it
+    ran. It ships whatever the figure (the previous graph stays in the repository's history), so that the
+    next ``extend`` round compares its outcome with the shipped weights as the config serves them.
+    Returns {"from", "to"} (px, the 13-joint top-1 error of the old card and of the new graph).
+    """
+    card = json.loads((MODEL_DIR / CARD_NAME).read_text())
+    weights, key, commit = MODEL_DIR / WEIGHTS_NAME, f"lsp:lspet/onnx:{card['id']}", repo_commit()
+    base = root / f"reexport-{card['version']}"
+    export(cfg, weights, base / "model", card["id"])
+    eval_real(cfg, base / "model", base / "eval.json", "--baseline")  # the mean pose: from weights.pt
+    export(cfg, weights, MODEL_DIR, card["id"], base / "eval.json", weights=True)
+    set_reproduce(MODEL_DIR, [*card["training"]["reproduce"],
+                              f"{REEXPORT_COMMAND}  # from version {card['version']}, at commit {commit}"])
+    before, after = card["metrics"][key]["pose_2d_px"]["top1"]["all"], real_errors(base / "eval.json", key)["top1"]
+    print(f"reexport: held-out top-1 {before:.2f} -> {after:.2f} px; shipped to models/default")
+    return {"from": before, "to": after}
+
+
 def grown_parts(start: Path, options: dict) -> list[str]:
     """The growable parts (``services.train.models.GROWABLE``) that a run of ``options`` from the checkpoint
     ``start`` makes larger than the start has them."""
@@ -460,7 +491,7 @@ def unpark(carried: Path, base: Path) -> None:
 
 STEPS = ("synth", "fit", "lift", "finetune", "eval", "export", "regressor")
 #: Steps that ``all`` leaves out.
-EXTRA_STEPS = ("sweep", "extend", "park")
+EXTRA_STEPS = ("sweep", "extend", "park", "reexport")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -481,7 +512,7 @@ def main(argv: list[str] | None = None) -> None:
             {"extend": extend, "park": park}[step](cfg, root, args.attempt)
         else:
             {"synth": synth, "fit": fit, "lift": lift, "finetune": finetune, "eval": evaluate,
-             "regressor": regressor, "sweep": sweep}[step](cfg, root)
+             "regressor": regressor, "sweep": sweep, "reexport": reexport}[step](cfg, root)
 
 
 if __name__ == "__main__":

@@ -77,6 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="hybrid head: serve the class means, not the 2D branch (for comparison)")
     p_exp.add_argument("--flip-test", dest="flip", action="store_true",
                        help="class heads: also run on the mirrored image and average (twice the compute)")
+    p_exp.add_argument("--zoom", type=float, default=1.0,
+                       help="run the network on the crop's centre enlarged this many times (the box made tighter; "
+                            "rounded to a whole even side: 1.1 is 242 px) and map its 2D answer back")
     p_exp.add_argument("--weights", action="store_true",
                        help="also write weights.pt: the torch weights and classes, a start for fit --init-from")
     _add_settings_options(p_exp, ("model_id",))
@@ -171,7 +174,8 @@ def _run(name: str, args: dict, command: str) -> int:
     metrics = read_metrics(args["metrics"]) if args.get("metrics") else None
     card = export_model(args["checkpoint"], args["out"], metrics=metrics,
                         model_id=args.get("model_id", Settings().model_id), refine=args.get("refine", True),
-                        flip=args.get("flip", False), weights=args.get("weights", False))
+                        flip=args.get("flip", False), weights=args.get("weights", False),
+                        zoom=args.get("zoom", 1.0))
     print(json.dumps({k: card[k] for k in ("id", "version", "architecture", "head", "num_classes", "top_k")}))
     return 0
 

@@ -18,13 +18,14 @@ from services.train.models import IMAGE_MEAN, IMAGE_STD, POSE_3D_RANGE_M
 
 def build_card(ckpt: dict, onnx_path: Path, metrics: dict | None = None,
                model_id: str | None = None, created: dt.datetime | None = None, refine: bool = True,
-               flip: bool = False) -> dict:
+               flip: bool = False, zoom: float = 1.0) -> dict:
     """The card of ``onnx_path``, exported from the checkpoint dict ``ckpt``.
 
     T (``top_k``) is the contract's: min(50, K), or 1 for the regressor.
     ``metrics`` defaults to the checkpoint's last validation. ``refine``:
     whether a hybrid graph serves its 2D branch; ``flip``: whether the graph
-    averages over the mirrored image too (both ``models.ExportGraph``).
+    averages over the mirrored image too; ``zoom``: how many times the graph
+    enlarges the crop's centre for the network (all ``models.ExportGraph``).
     The version is the first 12 hex digits of the ONNX file's sha256, so two
     different graphs never share one.
     """
@@ -58,6 +59,7 @@ def build_card(ckpt: dict, onnx_path: Path, metrics: dict | None = None,
         "metrics": metrics if metrics is not None else {"validation": ckpt.get("val", {})},
         "onnx_sha256": sha,
         "test_time_flip": flip,
+        "test_time_zoom": zoom,
     }
     if ckpt.get("averaged_with"):  # average.average_checkpoints: the other runs in the weights
         card["training"]["averaged_with"] = ckpt["averaged_with"]

@@ -34,7 +34,9 @@ from services.train.fit import graph_from_checkpoint, load_checkpoint, save_atom
 
 OPSET = 17
 PARITY_ATOL = 1e-4
-POSE_RTOL, POSE_ATOL = 1e-4, 1e-2
+POSE_RTOL = 1e-4
+#: (poses_3d mm, poses_2d px): a hybrid's 3D pose is its 2D pose at the class's scale, about 4 to 10 mm a px.
+POSE_ATOL = (0.1, 1e-2)
 
 
 def export_onnx(graph: torch.nn.Module, path: str | os.PathLike) -> None:
@@ -81,7 +83,7 @@ def check_parity(graph: torch.nn.Module, onnx_path: str | os.PathLike, batch: in
     Raises ModelCardError when the scores differ by more than ``atol``, the
     top-k class ids differ (but for the order of classes whose scores lie
     within ``atol``: ``same_ranking``), or the poses of a class differ by more
-    than ``POSE_RTOL`` relative (plus ``POSE_ATOL`` mm or px).
+    than ``POSE_RTOL`` relative (plus ``POSE_ATOL``'s mm or px).
     """
     import onnxruntime as ort
 
@@ -93,8 +95,8 @@ def check_parity(graph: torch.nn.Module, onnx_path: str | os.PathLike, batch: in
     diff = float(np.abs(got[0] - want[0]).max())
     ranks = same_ranking(got[1], want[1], want[0], atol)
     poses_agree = ranks is not None and all(
-        np.allclose(g[b, t], w[b, ranks[b, t]], rtol=POSE_RTOL, atol=POSE_ATOL)
-        for g, w in zip(got[2:], want[2:]) for b, t in np.argwhere(ranks >= 0))
+        np.allclose(g[b, t], w[b, ranks[b, t]], rtol=POSE_RTOL, atol=atol)
+        for g, w, atol in zip(got[2:], want[2:], POSE_ATOL) for b, t in np.argwhere(ranks >= 0))
     if diff > atol or not poses_agree:
         raise ModelCardError(f"{onnx_path}: onnxruntime and torch disagree (max score difference {diff:.2e})",
                              field="onnx")
@@ -103,21 +105,22 @@ def check_parity(graph: torch.nn.Module, onnx_path: str | os.PathLike, batch: in
 
 def export_model(checkpoint: str | os.PathLike, out_dir: str | os.PathLike, metrics: dict | None = None,
                  model_id: str | None = None, refine: bool = True, flip: bool = False,
-                 weights: bool = False) -> dict:
+                 weights: bool = False, zoom: float = 1.0) -> dict:
     """Export a checkpoint into ``out_dir`` (model.onnx, model.json); returns the validated card.
 
     ``refine=False`` serves a hybrid model's class means instead of its 2D branch (for comparison);
-    ``flip=True`` adds the test-time flip (``models.ExportGraph``); ``weights=True`` also writes
+    ``flip=True`` adds the test-time flip and ``zoom`` > 1 the network's view of the crop's centre enlarged
+    (both ``models.ExportGraph``); ``weights=True`` also writes
     ``weights.pt`` (module docstring), and without it a stale one is removed.
     """
     ckpt = load_checkpoint(checkpoint)
-    graph, _ = graph_from_checkpoint(ckpt, MAX_TOP_K, refine, flip)
+    graph, _ = graph_from_checkpoint(ckpt, MAX_TOP_K, refine, flip, zoom)
     out_dir = Path(out_dir)
     onnx_path = out_dir / ONNX_NAME
     export_onnx(graph, onnx_path)
     check_parity(graph, onnx_path)
     write_json_atomic(out_dir / CARD_NAME, build_card(ckpt, onnx_path, metrics, model_id, refine=refine,
-                                                          flip=flip))
+                                                          flip=flip, zoom=graph.zoom))
     if weights:
         save_atomic(weights_only(ckpt), out_dir / WEIGHTS_NAME)
     else:  # the weights of an earlier export would not be this model's

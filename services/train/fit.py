@@ -209,15 +209,15 @@ def model_from_checkpoint(ckpt: dict) -> PoseNet:
     return net.eval()
 
 
-def graph_from_checkpoint(ckpt: dict, top_k: int = MAX_TOP_K, refine: bool = True, flip: bool = False
-                          ) -> tuple[ExportGraph, PoseClasses | None]:
-    """The servable graph of a checkpoint (and its classes); ``refine``, ``flip``: see ExportGraph."""
+def graph_from_checkpoint(ckpt: dict, top_k: int = MAX_TOP_K, refine: bool = True, flip: bool = False,
+                          zoom: float = 1.0) -> tuple[ExportGraph, PoseClasses | None]:
+    """The servable graph of a checkpoint (and its classes); ``refine``, ``flip``, ``zoom``: see ExportGraph."""
     classes = classes_from_checkpoint(ckpt)
     net = model_from_checkpoint(ckpt)
     if classes is None:
-        return ExportGraph(net, flip=flip).eval(), None
+        return ExportGraph(net, flip=flip, zoom=zoom).eval(), None
     graph = ExportGraph(net, torch.from_numpy(classes.means_3d), torch.from_numpy(classes.means_2d), top_k, refine,
-                        flip)
+                        flip, zoom)
     return graph.eval(), classes
 
 

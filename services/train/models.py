@@ -87,6 +87,12 @@ compute). Averaging the scores multiplies the two spatial distributions
 and a right ankle say, the other's vote decides, where averaging the two
 answers would land between them (the same weights on the held-out LSPET
 photos: 23.25 -> 22.96 px, the head, feet and hands gaining most).
+``zoom`` > 1 runs the network on the crop's centre enlarged that many times
+(``zoom_centre``: the DESIGN box made tighter, 1.4 / zoom times the joints'
+extent) and maps the answered 2D pose back into the crop (``unzoom``): a
+larger person, limbs over more heatmap cells, at no extra compute (session
+39, the same weights on the held-out LSPET photos: see the README). The class
+means answer as they are: they live in the pose's own box, the crop.
 """
 
 from __future__ import annotations
@@ -190,6 +196,36 @@ def _compact_features() -> tuple[nn.Module, int]:
         nn.Dropout(0.2),
     )
     return features, 256
+
+
+def zoomed_size(zoom: float, size: int = CROP_SIZE) -> int:
+    """The side (px) that a ``size`` crop is resized to before its centre ``size`` x ``size`` is cut out, for
+    ``zoom`` (>= 1): ``size * zoom`` rounded to a whole number of ``size``'s parity (1.1: 242), so the cut
+    is centred to the pixel; the zoom served is that side / ``size``. Raises ValueError for ``zoom`` < 1."""
+    if not zoom >= 1.0:
+        raise ValueError(f"zoom {zoom}: needs zoom >= 1 (the network sees the crop's centre enlarged)")
+    return size + 2 * round(size * (zoom - 1.0) / 2.0)
+
+
+def zoom_centre(image: torch.Tensor, side: int) -> torch.Tensor:
+    """(B, C, n, n) -> (B, C, n, n): the image resized to side x side (bilinear), its centre n x n cut out.
+
+    The same as ``shared.camera.zoom_affine(n, n, side / n)`` under a bilinear warp: output pixel j samples
+    the input at (n - 1) / 2 + (j - (n - 1) / 2) * n / side, about the centre pixel (``unzoom`` inverts it).
+    """
+    n = image.shape[-1]
+    big = nn.functional.interpolate(image, size=(side, side), mode="bilinear", align_corners=False)
+    cut = (side - n) // 2
+    return big[:, :, cut:cut + n, cut:cut + n]
+
+
+def unzoom(points: torch.Tensor, zoom: float, size: int = CROP_SIZE) -> torch.Tensor:
+    """(..., 2) px in a ``zoom_centre``d crop -> the same points in the crop (pixel centres at whole px);
+    ``zoom`` 1: the points themselves."""
+    if zoom == 1.0:
+        return points
+    centre = (size - 1) / 2.0
+    return centre + (points - centre) / zoom
 
 
 def cell_centres(n: int, size: float = CROP_SIZE, like: torch.Tensor | None = None) -> torch.Tensor:
@@ -387,14 +423,20 @@ class ExportGraph(nn.Module):
     the same classes, with the poses placed on the 2D branch's answer (module
     docstring) unless ``refine`` is False. Regressor: T = 1, scores 1.0,
     class_ids -1, and the poses are the de-normalised output. ``flip``: the
-    test-time flip of the module docstring (class heads only).
+    test-time flip of the module docstring (class heads only). ``zoom``: the
+    network sees the crop's centre enlarged that many times (rounded by
+    ``zoomed_size``; ``self.zoom`` is the value served), and the 2D pose it
+    answers is mapped back into the crop (the class means' are not: they live
+    in the pose's own box).
     """
 
     def __init__(self, net: PoseNet, means_3d: torch.Tensor | None = None,
                  means_2d: torch.Tensor | None = None, top_k: int = 50, refine: bool = True,
-                 flip: bool = False) -> None:
+                 flip: bool = False, zoom: float = 1.0) -> None:
         super().__init__()
         self.net = net
+        self.zoomed_side = zoomed_size(zoom)
+        self.zoom = self.zoomed_side / CROP_SIZE  # as served: rounded to a whole side
         self.classifier = net.head_type in CLASS_HEADS
         self.refine = refine and net.head_type == "hybrid"
         if flip and not self.classifier:
@@ -415,13 +457,17 @@ class ExportGraph(nn.Module):
         self.top_k = min(top_k, net.num_classes) if self.classifier else 1
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        if self.zoom != 1.0:
+            image = zoom_centre(image, self.zoomed_side)
         return self.answer(*self.net(image, heatmaps=True), image)
 
     def answer(self, out: torch.Tensor, heatmaps: torch.Tensor | None, image: torch.Tensor
                ) -> tuple[torch.Tensor, ...]:
-        """``forward`` given the net's pair (``heatmaps=True``) for ``image`` (the flip runs it once more)."""
+        """``forward`` given the net's pair (``heatmaps=True``) for ``image`` (the flip runs it once more),
+        ``image`` as the net saw it (zoomed, with ``zoom``)."""
         if not self.classifier:
             pose_3d, pose_2d = decode_regression(out)
+            pose_2d = unzoom(pose_2d, self.zoom)
             scores = torch.ones_like(out[:, :1])
             class_ids = (torch.zeros_like(out[:, :1]) - 1.0).to(torch.int64)
             return scores, class_ids, pose_3d.unsqueeze(1), pose_2d.unsqueeze(1)
@@ -435,7 +481,7 @@ class ExportGraph(nn.Module):
         scores, class_ids = torch.topk(probs, self.top_k, dim=1)
         if not self.refine:
             return scores, class_ids, self.means_3d[class_ids], self.means_2d[class_ids]
-        pose_2d = soft_argmax(heatmaps) + (self.flip_shift if self.flip else 0.0)
+        pose_2d = unzoom(soft_argmax(heatmaps) + (self.flip_shift if self.flip else 0.0), self.zoom)
         poses_2d = pose_2d.unsqueeze(1).expand(-1, self.top_k, -1, -1)
         # shared.camera.place_on_image, in torch: x, y = (u - offset) / scale, z kept, re-centred on the torso.
         xy = (poses_2d - self.offset[class_ids].unsqueeze(2)) / self.scale[class_ids][..., None, None]

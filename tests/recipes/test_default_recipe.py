@@ -73,9 +73,9 @@ def test_the_shipped_run_is_one_the_recipe_evaluates():
     assert cfg["ship"] in recipe.RUNS and set(cfg["model_ids"]) == set(recipe.RUNS)
 
 
-@pytest.mark.parametrize("flip_test", [False, True])
-def test_exports_pass_the_flip_and_the_class_means_variant(tmp_path, commands, flip_test):
-    cfg = {**json.loads(recipe.CONFIG.read_text()), "flip_test": flip_test}
+@pytest.mark.parametrize("flip_test,test_zoom", [(False, 1.0), (True, 1.05)])
+def test_exports_pass_the_flip_the_zoom_and_the_class_means_variant(tmp_path, commands, flip_test, test_zoom):
+    cfg = {**json.loads(recipe.CONFIG.read_text()), "flip_test": flip_test, "test_zoom": test_zoom}
     for name in ("model", "classes"):  # what the (not run) export command would have written
         (tmp_path / name).mkdir()
         (tmp_path / name / "model.json").write_text('{"training": {}}')
@@ -83,6 +83,7 @@ def test_exports_pass_the_flip_and_the_class_means_variant(tmp_path, commands, f
     recipe.export_run(cfg, tmp_path, tmp_path / "classes", "finetune", refine=False)
     shipped, classes = (vars(build_parser().parse_args(c)) for c in commands)
     assert shipped["flip"] is classes["flip"] is flip_test
+    assert shipped["zoom"] == classes["zoom"] == test_zoom
     assert shipped["refine"] and not classes["refine"]
     assert shipped["checkpoint"] == tmp_path / "finetune" and shipped["model_id"] == cfg["model_ids"]["finetune"]
     assert classes["model_id"] == shipped["model_id"] + "-class-means"
@@ -102,6 +103,42 @@ def test_the_export_step_ships_the_torch_weights_with_the_model(tmp_path, comman
     # The evaluation's exports (scratch folders) do not carry them.
     recipe.export_run(json.loads(recipe.CONFIG.read_text()), tmp_path, model_dir, "finetune")
     assert not vars(build_parser().parse_args(commands[-1]))["weights"]
+
+
+def test_reexport_serves_the_shipped_weights_as_the_config_says_and_records_the_step(tmp_path, monkeypatch):
+    cfg = {**json.loads(recipe.CONFIG.read_text()), "flip_test": True, "test_zoom": 1.05}
+    model_dir = tmp_path / "models" / "default"
+    model_dir.mkdir(parents=True)
+    key = "lsp:lspet/onnx:the-model"
+    card = {"id": "the-model", "version": "abc123", "metrics": {key: {"pose_2d_px": {"top1": {"all": 21.5}}}},
+            "training": {"reproduce": ["python -m recipes.default.recipe all"]}}
+    (model_dir / "model.json").write_text(json.dumps(card))
+    monkeypatch.setattr(recipe, "MODEL_DIR", model_dir)
+    ran = []
+
+    def run(cmd):  # an export writes its card, an eval its results
+        args = vars(build_parser().parse_args(cmd[3:]))
+        ran.append(args)
+        if args["command"] == "export":
+            args["out"].mkdir(parents=True, exist_ok=True)
+            (args["out"] / "model.json").write_text(json.dumps({**card, "training": {}}))
+        else:
+            args["out"].write_text(json.dumps({"results": {key: {"pose_2d_px": {"top1": {"all": 21.1}}}}}))
+
+    monkeypatch.setattr(recipe, "run", run)
+    assert recipe.reexport(cfg, tmp_path) == {"from": 21.5, "to": 21.1}
+    scratch, evaluation, shipped = ran
+    base = tmp_path / "reexport-abc123"
+    assert [a["command"] for a in ran] == ["export", "eval", "export"]
+    assert scratch["checkpoint"] == shipped["checkpoint"] == model_dir / "weights.pt"
+    assert scratch["out"] == base / "model" and scratch["flip"] and scratch["zoom"] == 1.05
+    assert evaluation["model"] == base / "model" and evaluation["baseline"]
+    assert shipped["out"] == model_dir and shipped["weights"] and shipped["metrics"] == base / "eval.json"
+    assert shipped["zoom"] == 1.05 and shipped["model_id"] == "the-model"
+    reproduce = json.loads((model_dir / "model.json").read_text())["training"]["reproduce"]
+    step = f"python -m recipes.default.recipe reexport  # from version abc123, at commit {recipe.repo_commit()}"
+    assert reproduce == [*card["training"]["reproduce"], step]
+    assert "reexport" in recipe.EXTRA_STEPS and "reexport" not in recipe.STEPS
 
 
 SWEEP = {"fit_steps": 40, "finetune_steps": 30, "candidates": [

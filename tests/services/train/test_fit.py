@@ -228,6 +228,9 @@ def test_hybrid_run_trains_its_2d_branch_and_exports_both_answers(toy_shards, tm
     assert refined["version"] != classes["version"]
     flipped = export_model(result.checkpoint, tmp_path / "flipped", flip=True)
     assert flipped["test_time_flip"] and not refined["test_time_flip"]
+    # The zoom as served: 220 x 1.15 = 253 px rounded to an even side, 252 (onnxruntime agreeing with torch).
+    zoomed = export_model(result.checkpoint, tmp_path / "zoomed", flip=True, zoom=1.15)
+    assert zoomed["test_time_zoom"] == 252 / 220 and refined["test_time_zoom"] == 1.0
 
 
 def test_heatmap_ce_known_answers():

@@ -313,6 +313,56 @@ def test_test_time_flip_answers_an_image_and_its_mirror_alike(head):
         models.ExportGraph(models.build_model("compact", "regressor", 6), flip=True)
 
 
+def test_zoomed_size_rounds_to_a_centred_side_and_refuses_a_zoom_out():
+    assert [models.zoomed_size(z) for z in (1.0, 1.1, 1.15, 1.2)] == [220, 242, 252, 264]
+    with pytest.raises(ValueError, match="zoom >= 1"):
+        models.zoomed_size(0.9)
+
+
+def test_zoom_centre_is_the_zoom_affine_warp():
+    # Brute-force reference: OpenCV's bilinear warp by shared.camera.zoom_affine about the centre pixel.
+    import cv2
+
+    from shared.camera import zoom_affine
+
+    image = np.random.default_rng(0).uniform(0, 255, (220, 220, 3)).astype(np.float32)
+    want = cv2.warpAffine(image, zoom_affine(220, 220, 242 / 220), (220, 220), flags=cv2.INTER_LINEAR)
+    got = models.zoom_centre(torch.from_numpy(image.transpose(2, 0, 1)[None].copy()), 242)[0].numpy()
+    assert np.abs(got.transpose(1, 2, 0) - want).max() < 0.05  # OpenCV's weights are fixed point
+
+
+def test_unzoom_known_answers():
+    # Zoomed 1.1 about the centre pixel 109.5: the centre stays, the zoomed frame's 0 is 109.5 - 109.5 / 1.1.
+    points = torch.tensor([[109.5, 109.5], [0.0, 219.0]])
+    got = models.unzoom(points, 1.1)
+    torch.testing.assert_close(got, torch.tensor([[109.5, 109.5], [109.5 / 11, 219.0 - 109.5 / 11]]))
+    assert models.unzoom(points, 1.0) is points
+
+
+def test_a_zoomed_graph_answers_where_the_joint_is_in_the_crop():
+    # A net whose every joint's heatmap is the image's brightness (one cell a px): its soft-argmax is the
+    # brightness's centroid, plus the half px from the pixel grid to the cell grid. A blob centred at
+    # (50, 80) lands about 6 px further from the centre once zoomed 1.1; mapped back it is where it was.
+    net = models.build_model("compact", "hybrid", 2).eval()
+
+    def forward(image, heatmaps=True):
+        return torch.zeros(len(image), 2), torch.log(image[:, :1] + 1e-12).expand(-1, 14, -1, -1)
+
+    net.forward = forward
+    yy, xx = np.mgrid[0:220, 0:220]
+    blob = torch.from_numpy(np.exp(-((xx - 50.0) ** 2 + (yy - 80.0) ** 2) / 18.0)).float()
+    image = blob.expand(1, 3, 220, 220).contiguous()
+    means = torch.zeros(2, 14, 3), torch.zeros(2, 14, 2)
+    plain = models.ExportGraph(net, *means, top_k=1)
+    zoomed = models.ExportGraph(net, *means, top_k=1, zoom=1.1)
+    with torch.no_grad():
+        at, seen = plain(image)[3][0, 0, 0], plain(models.zoom_centre(image, 242))[3][0, 0, 0]
+        back = zoomed(image)[3][0, 0, 0]
+    torch.testing.assert_close(at, torch.tensor([50.5, 80.5]), rtol=0, atol=1e-2)
+    torch.testing.assert_close(seen, torch.tensor([109.5 - 59.5 * 1.1, 109.5 - 29.5 * 1.1]) + 0.5, rtol=0, atol=2e-2)
+    torch.testing.assert_close(back, torch.tensor([50.0, 80.0]) + 0.5 / 1.1, rtol=0, atol=2e-2)
+
+
 def test_soft_argmax_answers_float32_px_for_bfloat16_scores():
     # In bfloat16 the px near 220 step by 1; the expectation is taken in float32.
     logits = torch.zeros(1, 1, 4, 5, dtype=torch.bfloat16)
