@@ -79,6 +79,27 @@ def joint_profiles(errors: np.ndarray, swapped: np.ndarray) -> dict[str, dict[st
     return profile
 
 
+def error_rows(answers: dict[str, np.ndarray], gt: np.ndarray, visible: np.ndarray) -> dict[str, dict[str, float]]:
+    """Per named answer ((N, 14, 2) px) against gt (N, 14, 2) px, visible (N, 14): its 2D error (px) per
+    group and over the 13 joints (``shared.metrics.group_errors``), and over the 13 on each half of the
+    photos in order ("first_half", "second_half"), to show a gain is not one lucky half."""
+    half, rows = len(gt) // 2, {}
+    for name, pose in answers.items():
+        errors = pose_2d_error(pose, gt, visible)
+        rows[name] = {**group_errors(errors), "first_half": group_errors(errors[:half])["all"],
+                      "second_half": group_errors(errors[half:])["all"]}
+    return rows
+
+
+def print_rows(title: str, rows: dict[str, dict[str, float]]) -> None:
+    """``error_rows`` as a table, one line per answer."""
+    groups = ("feet", "knees", "hips", "hands", "elbows", "shoulders", "head")
+    print(f"{title:58s} {'all':>6s} {'1st':>6s} {'2nd':>6s} " + " ".join(f"{g:>9s}" for g in groups))
+    for name, r in rows.items():
+        print(f"{name:58s} {r['all']:6.2f} {r['first_half']:6.2f} {r['second_half']:6.2f} "
+              + " ".join(f"{r[g]:9.1f}" for g in groups))
+
+
 def held_out_crops(lsp: Path, ids: set[str]) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
     """(images (N, 3, 220, 220) float32 RGB, pose_2d (N, 14, 2) px, visible (N, 14)) of the held-out photos."""
     pool = load_pool([("lsp", lsp)], mirror=False)
@@ -122,18 +143,9 @@ def main() -> None:
         **{f"  scores + top class prior, sigma {s:.0f} px": soft_argmax(
             scores + gaussian_prior(class_2d, s, *scores.shape[-2:])) + shift for s in PRIOR_SIGMAS_PX},
     }
-    half = len(gt) // 2
-    rows = {}
-    for name, pose in decodes.items():
-        errors = pose_2d_error(pose.numpy(), gt, visible)
-        rows[name] = {**group_errors(errors), "first_half": group_errors(errors[:half])["all"],
-                      "second_half": group_errors(errors[half:])["all"]}
+    rows = error_rows({name: pose.numpy() for name, pose in decodes.items()}, gt, visible)
     print(f"{args.weights}: {len(gt)} held-out photos, 2D error px over the 13 joints")
-    groups = ("feet", "knees", "hips", "hands", "elbows", "shoulders", "head")
-    print(f"{'decode':58s} {'all':>6s} {'1st':>6s} {'2nd':>6s} " + " ".join(f"{g:>9s}" for g in groups))
-    for name, r in rows.items():
-        print(f"{name:58s} {r['all']:6.2f} {r['first_half']:6.2f} {r['second_half']:6.2f} "
-              + " ".join(f"{r[g]:9.1f}" for g in groups))
+    print_rows("decode", rows)
 
     served_np = served_2d.numpy()
     profile = joint_profiles(pose_2d_error(served_np, gt, visible),

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.flip_decodes import joint_profiles, gaussian_prior, windowed_soft_argmax
+from benchmarks.flip_decodes import error_rows, gaussian_prior, joint_profiles, windowed_soft_argmax
 
 
 def test_the_window_keeps_the_top_cells_neighbourhood_only():
@@ -36,3 +36,12 @@ def test_error_profile_counts_the_visible_errors_of_each_joint():
     assert p == pytest.approx({"mean": 45.0, "median": 35.0, "p90": 85.0, "gross_share": 0.5,
                                "gross_error_share": 150.0 / 180.0, "swap": 0.25})
     assert joint_profiles(errors, swapped)["l_ankle"]["mean"] == pytest.approx(60.0)
+
+
+def test_error_rows_give_each_half_of_the_photos_its_own_figure():
+    # Four photos, every joint visible; the answer is 3 px off on the first two and 5 px off on the last two.
+    gt = np.zeros((4, 14, 2))
+    answer = gt + np.array([[[3.0, 0.0]]] * 2 + [[[0.0, 5.0]]] * 2)
+    (row,) = error_rows({"answer": answer}, gt, np.ones((4, 14), bool)).values()
+    assert (row["first_half"], row["second_half"], row["all"]) == pytest.approx((3.0, 5.0, 4.0))
+    assert row["feet"] == row["head"] == pytest.approx(4.0)

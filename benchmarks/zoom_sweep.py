@@ -1,0 +1,71 @@
+"""The shipped weights on the held-out real photos at several test-time zooms.
+
+    python benchmarks/zoom_sweep.py
+    python benchmarks/zoom_sweep.py --weights models/default/weights.pt --lsp ../shared/data/lspet \\
+        --include-ids recipes/default/val_ids.json --zooms 1 1.009 1.03 1.05 1.1 1.15 1.2
+
+Each held-out photo is cut out with the DESIGN box (``services.train eval``'s
+crop) and answered by the weights' served graph (the hybrid's 2D branch with
+the test-time flip, in torch: ``export_onnx`` checks the ONNX file against
+it) built with each zoom (``models.ExportGraph``): the network sees the crop's
+centre enlarged (``models.zoom_centre``, the side rounded to a whole even
+number of px, so the zoom served is the row's) and its 2D answer is mapped
+back into the crop. 2D error over the 13 joints, on each half of the photos
+(file order) and per group as in the paper's Table 4.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run as a script: make the repo's packages importable
+    sys.path.insert(0, str(REPO))
+
+from benchmarks.flip_decodes import error_rows, held_out_crops, print_rows  # noqa: E402
+from services.train.fit import graph_from_checkpoint, load_checkpoint  # noqa: E402
+from shared.sources import read_id_list  # noqa: E402
+
+ZOOMS = (1.0, 1.009, 1.03, 1.05, 1.1, 1.15, 1.2)
+
+
+@torch.no_grad()
+def zoomed_answers(ckpt: dict, images: torch.Tensor, zooms: tuple[float, ...], batch_size: int = 32
+                   ) -> dict[float, np.ndarray]:
+    """{zoom served: (N, 14, 2) px}, the top answer's 2D pose of the checkpoint's flipped graph at each zoom
+    for images (N, 3, 220, 220) float32 RGB 0..255."""
+    answers = {}
+    for zoom in zooms:
+        graph, _ = graph_from_checkpoint(ckpt, top_k=1, flip=True, zoom=zoom)
+        answers[graph.zoom] = torch.cat([graph(images[s:s + batch_size])[3][:, 0]
+                                         for s in range(0, len(images), batch_size)]).numpy()
+    return answers
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--weights", type=Path, default=REPO / "models" / "default" / "weights.pt")
+    parser.add_argument("--lsp", type=Path, default=REPO.parent / "shared" / "data" / "lspet")
+    parser.add_argument("--include-ids", type=Path, default=REPO / "recipes" / "default" / "val_ids.json")
+    parser.add_argument("--zooms", type=float, nargs="+", default=list(ZOOMS))
+    parser.add_argument("--batch-size", type=int, default=32)
+    args = parser.parse_args()
+    ckpt = load_checkpoint(args.weights)
+    if ckpt["head"] != "hybrid":
+        parser.error(f"{args.weights} is a {ckpt['head']!r} model; this study needs the hybrid head")
+    images, gt, visible = held_out_crops(args.lsp, read_id_list(args.include_ids))
+    answers = zoomed_answers(ckpt, images, tuple(args.zooms), args.batch_size)
+    rows = error_rows({f"zoom {z:.4f} ({round(220 * z)} px)": a for z, a in answers.items()}, gt, visible)
+    print(f"{args.weights}: {len(gt)} held-out photos, 2D error px over the 13 joints")
+    print_rows("test-time zoom (side resized to, then the centre 220)", rows)
+    print(json.dumps({"weights": str(args.weights), "zooms": rows}))
+
+
+if __name__ == "__main__":
+    main()
