@@ -394,8 +394,8 @@ def reexport(cfg: dict, root: Path) -> dict:
     card = json.loads((MODEL_DIR / CARD_NAME).read_text())
     weights, key, commit = MODEL_DIR / WEIGHTS_NAME, f"lsp:lspet/onnx:{card['id']}", repo_commit()
     base = root / f"reexport-{card['version']}"
-    export(cfg, weights, base / "model", card["id"])
-    eval_real(cfg, base / "model", base / "eval.json", "--baseline")  # the mean pose: from weights.pt
+    export(cfg, weights, base / "model", card["id"], weights=True)
+    eval_real(cfg, base / "model", base / "eval.json", "--baseline")  # the mean pose: from its weights.pt
     export(cfg, weights, MODEL_DIR, card["id"], base / "eval.json", weights=True)
     set_reproduce(MODEL_DIR, [*card["training"]["reproduce"],
                               f"{REEXPORT_COMMAND}  # from version {card['version']}, at commit {commit}"])

@@ -132,6 +132,7 @@ def test_reexport_serves_the_shipped_weights_as_the_config_says_and_records_the_
     assert [a["command"] for a in ran] == ["export", "eval", "export"]
     assert scratch["checkpoint"] == shipped["checkpoint"] == model_dir / "weights.pt"
     assert scratch["out"] == base / "model" and scratch["flip"] and scratch["zoom"] == 1.05
+    assert scratch["weights"]  # the mean pose of the evaluation's baseline comes from them
     assert evaluation["model"] == base / "model" and evaluation["baseline"]
     assert shipped["out"] == model_dir and shipped["weights"] and shipped["metrics"] == base / "eval.json"
     assert shipped["zoom"] == 1.05 and shipped["model_id"] == "the-model"
