@@ -4,6 +4,8 @@ import json
 
 from services.train.export import check_parity
 from services.train.fit import RESUME_STATE, graph_from_checkpoint, load_checkpoint
+from services.train.models import zoomed_size
+from shared.camera import CROP_SIZE
 from shared.modelcard import ONNX_NAME, WEIGHTS_NAME, load_model_card
 from shared.sources import read_id_list
 from tests.support import REPO
@@ -37,5 +39,8 @@ def test_its_torch_weights_rebuild_the_shipped_graph():
     assert (weights["arch"], weights["head"], weights["num_classes"]) == (card["architecture"], card["head"],
                                                                           card["num_classes"])
     graph, _ = graph_from_checkpoint(weights, card["top_k"], refine="branch" in card["answer"]["pose_2d"],
-                                     flip=card["test_time_flip"])
+                                     flip=card["test_time_flip"], zoom=card["test_time_zoom"])
     check_parity(graph, MODEL / ONNX_NAME)  # raises when onnxruntime on the shipped file disagrees
+    # Served as the recipe's config says (``reexport`` ships it so when the config changes).
+    assert card["test_time_flip"] == CONFIG["flip_test"]
+    assert card["test_time_zoom"] == zoomed_size(CONFIG.get("test_zoom", 1.0)) / CROP_SIZE
