@@ -90,9 +90,11 @@ photos: 23.25 -> 22.96 px, the head, feet and hands gaining most).
 ``zoom`` > 1 runs the network on the crop's centre enlarged that many times
 (``zoom_centre``: the DESIGN box made tighter, 1.4 / zoom times the joints'
 extent) and maps the answered 2D pose back into the crop (``unzoom``): a
-larger person, limbs over more heatmap cells, at no extra compute (session
-39, the same weights on the held-out LSPET photos: see the README). The class
-means answer as they are: they live in the pose's own box, the crop.
+slightly larger person, resampled once more as every training image is by
+its augmentation warp, at no extra network compute (session 39, the same
+weights on the held-out LSPET photos: 21.49 -> 21.11 px at 1.055; README,
+"Test-time zoom"). The class means answer as they are: they live in the
+pose's own box, the crop.
 """
 
 from __future__ import annotations
