@@ -6,8 +6,8 @@
 
 Each held-out photo is cut out with the DESIGN box (``services.train eval``'s
 crop) and answered by the weights' served graph (the hybrid's 2D branch with
-the test-time flip, in torch: ``export_onnx`` checks the ONNX file against
-it) built with each zoom (``models.ExportGraph``): the network sees the crop's
+the test-time flip, in torch: ``export.check_parity`` holds the ONNX file
+to it) built with each zoom (``models.ExportGraph``): the network sees the crop's
 centre enlarged (``models.zoom_centre``, the side rounded to a whole even
 number of px, so the zoom served is the row's) and its 2D answer is mapped
 back into the crop. 2D error over the 13 joints, on each half of the photos
@@ -30,6 +30,7 @@ if str(REPO) not in sys.path:  # run as a script: make the repo's packages impor
 
 from benchmarks.flip_decodes import error_rows, held_out_crops, print_rows  # noqa: E402
 from services.train.fit import graph_from_checkpoint, load_checkpoint  # noqa: E402
+from shared.camera import CROP_SIZE  # noqa: E402
 from shared.sources import read_id_list  # noqa: E402
 
 ZOOMS = (1.0, 1.009, 1.03, 1.05, 1.1, 1.15, 1.2)
@@ -61,7 +62,7 @@ def main() -> None:
         parser.error(f"{args.weights} is a {ckpt['head']!r} model; this study needs the hybrid head")
     images, gt, visible = held_out_crops(args.lsp, read_id_list(args.include_ids))
     answers = zoomed_answers(ckpt, images, tuple(args.zooms), args.batch_size)
-    rows = error_rows({f"zoom {z:.4f} ({round(220 * z)} px)": a for z, a in answers.items()}, gt, visible)
+    rows = error_rows({f"zoom {z:.4f} ({round(CROP_SIZE * z)} px)": a for z, a in answers.items()}, gt, visible)
     print(f"{args.weights}: {len(gt)} held-out photos, 2D error px over the 13 joints")
     print_rows("test-time zoom (side resized to, then the centre 220)", rows)
     print(json.dumps({"weights": str(args.weights), "zooms": rows}))

@@ -368,15 +368,21 @@ def extend(cfg: dict, root: Path, attempt: int = 1) -> dict:
     before, after = card["metrics"][key]["pose_2d_px"]["top1"]["all"], real_errors(base / "eval.json", key)["top1"]
     shipped = after < before - min_gain
     if shipped:
-        export(cfg, outcome, MODEL_DIR, card["id"], base / "eval.json", weights=True)
-        command = EXTEND_COMMAND + (f" --attempt {attempt}" if attempt > 1 else "")
-        set_reproduce(MODEL_DIR, [*card["training"]["reproduce"],
-                                  f"{command}  # from version {card['version']}, at commit {commit}"])
+        ship(cfg, outcome, base / "eval.json", card, EXTEND_COMMAND + (f" --attempt {attempt}" if attempt > 1 else ""),
+             commit)
     alone = {"run_alone": real_errors(base / "eval-run.json")["top1"]} if average else {}
     print(f"extend: held-out top-1 {before:.2f} -> {after:.2f} px"
           + (f" (averaged with the start; the run alone: {alone['run_alone']:.2f} px); " if average else "; ")
           + ("shipped to models/default" if shipped else f"not shipped (not better by over {min_gain} px)"))
     return {"from": before, "to": after, "shipped": shipped, **alone}
+
+
+def ship(cfg: dict, checkpoint: Path, evaluation: Path, card: dict, command: str, commit: str) -> None:
+    """Export ``checkpoint`` to models/default with its weights and the metrics of ``evaluation``, its card's
+    ``reproduce`` the shipped ``card``'s plus ``command`` (the step that made it, at ``commit``)."""
+    export(cfg, checkpoint, MODEL_DIR, card["id"], evaluation, weights=True)
+    set_reproduce(MODEL_DIR, [*card["training"]["reproduce"],
+                              f"{command}  # from version {card['version']}, at commit {commit}"])
 
 
 def reexport(cfg: dict, root: Path) -> dict:
@@ -396,9 +402,7 @@ def reexport(cfg: dict, root: Path) -> dict:
     base = root / f"reexport-{card['version']}"
     export(cfg, weights, base / "model", card["id"], weights=True)
     eval_real(cfg, base / "model", base / "eval.json", "--baseline")  # the mean pose: from its weights.pt
-    export(cfg, weights, MODEL_DIR, card["id"], base / "eval.json", weights=True)
-    set_reproduce(MODEL_DIR, [*card["training"]["reproduce"],
-                              f"{REEXPORT_COMMAND}  # from version {card['version']}, at commit {commit}"])
+    ship(cfg, weights, base / "eval.json", card, REEXPORT_COMMAND, commit)
     before, after = card["metrics"][key]["pose_2d_px"]["top1"]["all"], real_errors(base / "eval.json", key)["top1"]
     print(f"reexport: held-out top-1 {before:.2f} -> {after:.2f} px; shipped to models/default")
     return {"from": before, "to": after}
