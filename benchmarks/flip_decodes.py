@@ -2,7 +2,7 @@
 
     python benchmarks/flip_decodes.py
     python benchmarks/flip_decodes.py --weights models/default/weights.pt --lsp ../shared/data/lspet \\
-        --include-ids recipes/default/val_ids.json
+        --include-ids recipes/default/val_ids.json --zoom 1.0545
 
 Each held-out photo is cut out with the DESIGN box (``services.train eval``'s
 crop) and run through the network twice, as given and mirrored. The rows
@@ -10,7 +10,10 @@ decode the two passes' 2D branch heatmaps in several ways (the served graph's
 own answers, with and without the flip, are two of them, from
 ``models.ExportGraph``), and the errors are given over the 13 joints, on each
 half of the photos (file order) and per group as in the paper's Table 4.
-Then the served answer's error profile per joint: mean, median, the share of
+Every pass sees the crop as the served graph does, its centre enlarged by
+``--zoom`` (default: the ``test_time_zoom`` of the card beside the weights, 1
+without one; ``models.zoom_centre``), and every decode is mapped back into the
+crop (``models.unzoom``). Then the served answer's error profile per joint: mean, median, the share of
 errors over ``shared.metrics.GROSS_ERROR_PX`` and their share of the sum, and how often the other
 side's joint lies over ``SWAP_MARGIN_PX`` closer to the answer (a left/right
 swap).
@@ -33,7 +36,7 @@ if str(REPO) not in sys.path:  # run as a script: make the repo's packages impor
 from services.train.evaluate import crop_pool_entries  # noqa: E402
 from services.train.fit import graph_from_checkpoint, load_checkpoint  # noqa: E402
 from services.train.models import (FLIP_SHIFT_PX, cell_centres, soft_argmax,  # noqa: E402
-                                   unmirror_heatmaps)
+                                   unmirror_heatmaps, unzoom, zoom_centre)
 from shared.camera import CROP_SIZE  # noqa: E402
 from shared.metrics import GROSS_ERROR_PX, error_profile, group_errors, pose_2d_error  # noqa: E402
 from shared.skeleton import FLIP_PERM, JOINTS  # noqa: E402
@@ -107,6 +110,12 @@ def held_out_crops(lsp: Path, ids: set[str]) -> tuple[torch.Tensor, np.ndarray, 
     return torch.from_numpy(images), poses, visible
 
 
+def served_zoom(weights: Path) -> float:
+    """The test-time zoom that the card beside ``weights`` (``model.json``) serves; 1 without a card."""
+    card = weights.parent / "model.json"
+    return float(json.loads(card.read_text()).get("test_time_zoom", 1.0)) if card.is_file() else 1.0
+
+
 @torch.no_grad()
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -114,11 +123,13 @@ def main() -> None:
     parser.add_argument("--lsp", type=Path, default=REPO.parent / "shared" / "data" / "lspet")
     parser.add_argument("--include-ids", type=Path, default=REPO / "recipes" / "default" / "val_ids.json")
     parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--zoom", type=float, help="test-time zoom (default: the card's beside --weights, else 1)")
     args = parser.parse_args()
     ckpt = load_checkpoint(args.weights)
-    served, _ = graph_from_checkpoint(ckpt, top_k=1, flip=True)
-    plain, _ = graph_from_checkpoint(ckpt, top_k=1)
-    class_means, _ = graph_from_checkpoint(ckpt, top_k=1, refine=False, flip=True)
+    zoom = served_zoom(args.weights) if args.zoom is None else args.zoom
+    served, _ = graph_from_checkpoint(ckpt, top_k=1, flip=True, zoom=zoom)
+    plain, _ = graph_from_checkpoint(ckpt, top_k=1, zoom=zoom)
+    class_means, _ = graph_from_checkpoint(ckpt, top_k=1, refine=False, flip=True, zoom=zoom)
     if served.net.head_type != "hybrid":
         parser.error(f"{args.weights} is a {served.net.head_type!r} model; this study needs the hybrid head")
     images, gt, visible = held_out_crops(args.lsp, read_id_list(args.include_ids))
@@ -126,25 +137,31 @@ def main() -> None:
     parts: dict[str, list[torch.Tensor]] = {"h": [], "h_m": [], "served": [], "plain": [], "class": []}
     for start in range(0, len(images), args.batch_size):
         x = images[start:start + args.batch_size]
-        parts["h"].append(served.net(x, heatmaps=True)[1])
-        parts["h_m"].append(served.net(torch.flip(x, dims=[3]), heatmaps=True)[1])
+        seen = zoom_centre(x, served.zoomed_side) if served.zoom != 1.0 else x  # what the graphs' net sees
+        parts["h"].append(served.net(seen, heatmaps=True)[1])
+        parts["h_m"].append(served.net(torch.flip(seen, dims=[3]), heatmaps=True)[1])
         for name, graph in (("served", served), ("plain", plain), ("class", class_means)):
             parts[name].append(graph(x)[3][:, 0])
     h, h_m, served_2d, plain_2d, class_2d = (torch.cat(parts[k]) for k in parts)
     scores = 0.5 * (h + unmirror_heatmaps(h_m))
     shift = torch.tensor(FLIP_SHIFT_PX)
     mirrored_back = torch.from_numpy(mirror_pose(soft_argmax(h_m).numpy(), CROP_SIZE))
+    class_seen = unzoom(class_2d, 1.0 / served.zoom)  # the class means in the frame the net saw
+
+    def back(pose: torch.Tensor) -> torch.Tensor:  # a decode of the heatmaps, from the frame the net saw
+        return unzoom(pose, served.zoom)
+
     decodes = {
         "one pass (the graph without the flip)": plain_2d,
-        "the flip: the two answers averaged": 0.5 * (soft_argmax(h) + mirrored_back),
+        "the flip: the two answers averaged": back(0.5 * (soft_argmax(h) + mirrored_back)),
         "the flip: the heatmap scores averaged (the graph, served)": served_2d,
-        **{f"  scores x {t}": soft_argmax(t * scores) + shift for t in TEMPERATURES},
-        **{f"  scores, window r = {r} cells": windowed_soft_argmax(scores, r) + shift for r in WINDOWS},
-        **{f"  scores + top class prior, sigma {s:.0f} px": soft_argmax(
-            scores + gaussian_prior(class_2d, s, *scores.shape[-2:])) + shift for s in PRIOR_SIGMAS_PX},
+        **{f"  scores x {t}": back(soft_argmax(t * scores) + shift) for t in TEMPERATURES},
+        **{f"  scores, window r = {r} cells": back(windowed_soft_argmax(scores, r) + shift) for r in WINDOWS},
+        **{f"  scores + top class prior, sigma {s:.0f} px": back(soft_argmax(
+            scores + gaussian_prior(class_seen, s, *scores.shape[-2:])) + shift) for s in PRIOR_SIGMAS_PX},
     }
     rows = error_rows({name: pose.numpy() for name, pose in decodes.items()}, gt, visible)
-    print(f"{args.weights}: {len(gt)} held-out photos, 2D error px over the 13 joints")
+    print(f"{args.weights}, zoom {served.zoom:.4f}: {len(gt)} held-out photos, 2D error px over the 13 joints")
     print_rows("decode", rows)
 
     served_np = served_2d.numpy()
@@ -155,7 +172,7 @@ def main() -> None:
     for name, p in profile.items():
         print(f"{name:11s} {p['mean']:6.1f} {p['median']:6.1f} {100 * p['gross_share']:6.1f} % "
               f"{100 * p['gross_error_share']:6.1f} % {100 * p['swap']:6.1f} %")
-    print(json.dumps({"weights": str(args.weights), "decodes": rows, "profile": profile}))
+    print(json.dumps({"weights": str(args.weights), "zoom": served.zoom, "decodes": rows, "profile": profile}))
 
 
 if __name__ == "__main__":

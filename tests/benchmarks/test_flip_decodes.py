@@ -1,8 +1,10 @@
+import json
+
 import numpy as np
 import pytest
 import torch
 
-from benchmarks.flip_decodes import error_rows, gaussian_prior, joint_profiles, windowed_soft_argmax
+from benchmarks.flip_decodes import error_rows, gaussian_prior, joint_profiles, served_zoom, windowed_soft_argmax
 
 
 def test_the_window_keeps_the_top_cells_neighbourhood_only():
@@ -45,3 +47,12 @@ def test_error_rows_give_each_half_of_the_photos_its_own_figure():
     (row,) = error_rows({"answer": answer}, gt, np.ones((4, 14), bool)).values()
     assert (row["first_half"], row["second_half"], row["all"]) == pytest.approx((3.0, 5.0, 4.0))
     assert row["feet"] == row["head"] == pytest.approx(4.0)
+
+
+def test_the_zoom_decoded_is_the_one_the_card_beside_the_weights_serves(tmp_path):
+    weights = tmp_path / "weights.pt"
+    assert served_zoom(weights) == 1.0  # no card: no zoom
+    (tmp_path / "model.json").write_text(json.dumps({"test_time_zoom": 232 / 220}))
+    assert served_zoom(weights) == 232 / 220
+    (tmp_path / "model.json").write_text(json.dumps({"test_time_flip": True}))  # a card from before the zoom
+    assert served_zoom(weights) == 1.0
