@@ -12,7 +12,7 @@ own answers, with and without the flip, are two of them, from
 half of the photos (file order) and per group as in the paper's Table 4.
 Every pass sees the crop as the served graph does, its centre enlarged by
 ``--zoom`` (default: the ``test_time_zoom`` of the card beside the weights, 1
-without one; ``models.zoom_centre``), and every decode is mapped back into the
+without one; ``models.ExportGraph.seen``), and every decode is mapped back into the
 crop (``models.unzoom``). Then the served answer's error profile per joint: mean, median, the share of
 errors over ``shared.metrics.GROSS_ERROR_PX`` and their share of the sum, and how often the other
 side's joint lies over ``SWAP_MARGIN_PX`` closer to the answer (a left/right
@@ -36,7 +36,7 @@ if str(REPO) not in sys.path:  # run as a script: make the repo's packages impor
 from services.train.evaluate import crop_pool_entries  # noqa: E402
 from services.train.fit import graph_from_checkpoint, load_checkpoint  # noqa: E402
 from services.train.models import (FLIP_SHIFT_PX, cell_centres, soft_argmax,  # noqa: E402
-                                   unmirror_heatmaps, unzoom, zoom_centre)
+                                   unmirror_heatmaps, unzoom)
 from shared.camera import CROP_SIZE  # noqa: E402
 from shared.metrics import GROSS_ERROR_PX, error_profile, group_errors, pose_2d_error  # noqa: E402
 from shared.skeleton import FLIP_PERM, JOINTS  # noqa: E402
@@ -137,7 +137,7 @@ def main() -> None:
     parts: dict[str, list[torch.Tensor]] = {"h": [], "h_m": [], "served": [], "plain": [], "class": []}
     for start in range(0, len(images), args.batch_size):
         x = images[start:start + args.batch_size]
-        seen = zoom_centre(x, served.zoomed_side) if served.zoom != 1.0 else x  # what the graphs' net sees
+        seen = served.seen(x)
         parts["h"].append(served.net(seen, heatmaps=True)[1])
         parts["h_m"].append(served.net(torch.flip(seen, dims=[3]), heatmaps=True)[1])
         for name, graph in (("served", served), ("plain", plain), ("class", class_means)):

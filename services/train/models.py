@@ -90,10 +90,10 @@ photos: 23.25 -> 22.96 px, the head, feet and hands gaining most).
 ``zoom`` > 1 runs the network on the crop's centre enlarged that many times
 (``zoom_centre``: the DESIGN box made tighter, 1.4 / zoom times the joints'
 extent) and maps the answered 2D pose back into the crop (``unzoom``): a
-slightly larger person, resampled once more as every training image is by
-its augmentation warp, at no extra network compute (session 39, the same
+slightly larger person, at no extra network compute (session 39, the same
 weights on the held-out LSPET photos: 21.49 -> 21.11 px at 1.055; README,
-"Test-time zoom"). The class means answer as they are: they live in the
+"Test-time zoom"; a blur of the crop instead gained nothing in session 40, so
+the gain is one of scale, not of the resample's softness). The class means answer as they are: they live in the
 pose's own box, the crop.
 """
 
@@ -459,9 +459,12 @@ class ExportGraph(nn.Module):
         self.top_k = min(top_k, net.num_classes) if self.classifier else 1
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        if self.zoom != 1.0:
-            image = zoom_centre(image, self.zoomed_side)
+        image = self.seen(image)
         return self.answer(*self.net(image, heatmaps=True), image)
+
+    def seen(self, image: torch.Tensor) -> torch.Tensor:
+        """(B, 3, 220, 220) -> the same as the net sees it: its centre enlarged by ``zoom`` (itself at 1)."""
+        return zoom_centre(image, self.zoomed_side) if self.zoom != 1.0 else image
 
     def answer(self, out: torch.Tensor, heatmaps: torch.Tensor | None, image: torch.Tensor
                ) -> tuple[torch.Tensor, ...]:

@@ -361,6 +361,8 @@ def test_a_zoomed_graph_answers_where_the_joint_is_in_the_crop():
     torch.testing.assert_close(at, torch.tensor([50.5, 80.5]), rtol=0, atol=1e-2)
     torch.testing.assert_close(seen, torch.tensor([109.5 - 59.5 * 1.1, 109.5 - 29.5 * 1.1]) + 0.5, rtol=0, atol=2e-2)
     torch.testing.assert_close(back, torch.tensor([50.0, 80.0]) + 0.5 / 1.1, rtol=0, atol=2e-2)
+    assert plain.seen(image) is image  # no zoom: the crop itself
+    assert torch.equal(zoomed.seen(image), models.zoom_centre(image, 242))
 
 
 def test_soft_argmax_answers_float32_px_for_bfloat16_scores():
