@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from collections import Counter
 from pathlib import Path
 
@@ -23,11 +24,14 @@ from services.train.data import in_split, iter_shard
 from shared.shards import list_shards
 
 
-def own_split_ids(lifted: Path, val_fraction: float, min_visible: int) -> list[str]:
-    """The source ids of the lifted samples in the "val" split with >= ``min_visible`` visible joints, sorted."""
-    ids = set()
+def own_split_ids(lifted: Path, val_fraction: float, min_visible: int, errors: Counter | None = None) -> list[str]:
+    """The source ids of the lifted samples in the "val" split with >= ``min_visible`` visible joints, sorted.
+
+    Unreadable shards and samples are skipped and counted into ``errors``."""
+    ids: set[str] = set()
+    errors = Counter() if errors is None else errors
     for shard in list_shards(lifted):
-        for key, _, label in iter_shard(shard, Counter()):
+        for key, _, label in iter_shard(shard, errors):
             if in_split(label, key, "val", val_fraction) and sum(label["visibility"]) >= min_visible:
                 ids.update(label["source_ids"])
     return sorted(ids)
@@ -40,12 +44,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--val-fraction", type=float, default=Settings().val_fraction)
     parser.add_argument("--min-visible", type=int, default=10)
     args = parser.parse_args(argv)
-    ids = own_split_ids(args.lifted, args.val_fraction, args.min_visible)
+    errors: Counter = Counter()
+    ids = own_split_ids(args.lifted, args.val_fraction, args.min_visible, errors)
+    if not ids:
+        sys.exit(f"no lifted sample of {args.lifted} is in the val split ({dict(errors) or 'no read errors'})")
     args.out.write_text(json.dumps({
         "source": str(args.lifted),
         "rule": f"lifted samples in the val split ({args.val_fraction}) with >= {args.min_visible} visible joints",
         "ids": ids}, indent=1) + "\n")
-    print(f"{len(ids)} ids -> {args.out}")
+    print(f"{len(ids)} ids -> {args.out}" + (f"; skipped: {dict(errors)}" if errors else ""))
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 
 import numpy as np
+import pytest
 
 from scripts.own_split_ids import main, own_split_ids
 from shared.shards import ShardWriter, encode_jpeg, sample_label
@@ -38,3 +39,11 @@ def test_ids_are_the_val_keys_with_enough_visible_joints(tmp_path):
     out = tmp_path / "ids.json"
     main([str(tmp_path), "--out", str(out), "--val-fraction", "0.3"])
     assert read_id_list(out) == set(expected)
+
+
+def test_an_empty_split_is_an_error_not_an_empty_list(tmp_path):
+    write_lifted(tmp_path, 10, 10)
+    out = tmp_path / "ids.json"
+    with pytest.raises(SystemExit, match="no lifted sample"):
+        main([str(tmp_path), "--out", str(out), "--val-fraction", "0.0"])
+    assert not out.exists()
