@@ -5,8 +5,9 @@
 A run trained on lifted photos (``services.train lift``) holds out the samples whose key hashes
 under ``val_fraction`` (``services.train.data.in_split``; the keys count the usable pool photos in
 file order, so the same photos every round while the pool stays the same). Those photos are real,
-never trained on as crops (the synthesis may still paste their patches into mosaics), and not the held-out ones of recipes/default/val_ids.json: a second set of real
-photos to check a choice made on the held-out ones (``benchmarks/flip_decodes.py --include-ids``).
+never trained on as crops (the synthesis may still paste their patches into mosaics), and not the
+held-out ones of recipes/default/val_ids.json: a second set of real photos to check a choice made on
+the held-out ones (``benchmarks/flip_decodes.py --include-ids``).
 The rule of the held-out list applies (``--min-visible``: at least that many of the 14 joints
 annotated visible). Writes ``{"source", "rule", "ids"}`` and prints the count.
 """
