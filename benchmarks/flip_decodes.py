@@ -161,7 +161,7 @@ def main() -> None:
             scores + gaussian_prior(class_seen, s, *scores.shape[-2:])) + shift) for s in PRIOR_SIGMAS_PX},
     }
     rows = error_rows({name: pose.numpy() for name, pose in decodes.items()}, gt, visible)
-    print(f"{args.weights}, zoom {served.zoom:.4f}: {len(gt)} held-out photos, 2D error px over the 13 joints")
+    print(f"{args.weights}, zoom {served.zoom:.4f}: {len(gt)} photos of {args.include_ids.name}, 2D error px over the 13 joints")
     print_rows("decode", rows)
 
     served_np = served_2d.numpy()

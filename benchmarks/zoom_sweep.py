@@ -63,7 +63,7 @@ def main() -> None:
     images, gt, visible = held_out_crops(args.lsp, read_id_list(args.include_ids))
     answers = zoomed_answers(ckpt, images, tuple(args.zooms), args.batch_size)
     rows = error_rows({f"zoom {z:.4f} ({round(CROP_SIZE * z)} px)": a for z, a in answers.items()}, gt, visible)
-    print(f"{args.weights}: {len(gt)} held-out photos, 2D error px over the 13 joints")
+    print(f"{args.weights}: {len(gt)} photos of {args.include_ids.name}, 2D error px over the 13 joints")
     print_rows("test-time zoom (side resized to, then the centre 220)", rows)
     print(json.dumps({"weights": str(args.weights), "zooms": rows}))
 
