@@ -8,7 +8,9 @@ Each held-out photo is cut out with the DESIGN box (``services.train eval``'s
 crop) and run through the network twice, as given and mirrored. The rows
 decode the two passes' 2D branch heatmaps in several ways (the served graph's
 own answers, with and without the flip, are two of them, from
-``models.ExportGraph``), and the errors are given over the 13 joints, on each
+``models.ExportGraph``; the mirrored pass alone is another), among them the
+flip with the mirrored pass's limb sides set to the unmirrored pass's where the
+two disagree (``sides_aligned``), and the errors are given over the 13 joints, on each
 half of the photos (file order) and per group as in the paper's Table 4.
 Every pass sees the crop as the served graph does, its centre enlarged by
 ``--zoom`` (default: the ``test_time_zoom`` of the card beside the weights, 1
@@ -39,13 +41,14 @@ from services.train.models import (FLIP_SHIFT_PX, cell_centres, soft_argmax,  # 
                                    unmirror_heatmaps, unzoom)
 from shared.camera import CROP_SIZE  # noqa: E402
 from shared.metrics import GROSS_ERROR_PX, error_profile, group_errors, pose_2d_error  # noqa: E402
-from shared.skeleton import FLIP_PERM, JOINTS  # noqa: E402
+from shared.skeleton import FLIP_PERM, JOINTS, SIDE_GROUPS  # noqa: E402
 from shared.sources import load_pool, mirror_pose, read_id_list  # noqa: E402
 
 SWAP_MARGIN_PX = 20.0
 TEMPERATURES = (0.7, 0.85, 1.5, 2.0)
 WINDOWS = (1, 3, 6)
 PRIOR_SIGMAS_PX = (30.0, 60.0, 90.0)
+SIDE_MARGINS_PX = (0.0, 20.0)
 
 
 def windowed_soft_argmax(heatmaps: torch.Tensor, radius: int) -> torch.Tensor:
@@ -67,6 +70,26 @@ def gaussian_prior(pose_2d: torch.Tensor, sigma_px: float, h: int, w: int) -> to
     du = cell_centres(w) - pose_2d[..., 0, None]
     dv = cell_centres(h) - pose_2d[..., 1, None]
     return -(du[..., None, :] ** 2 + dv[..., :, None] ** 2) / (2.0 * sigma_px ** 2)
+
+
+def sides_aligned(scores_back: torch.Tensor, answer: torch.Tensor, answer_back: torch.Tensor,
+                  margin_px: float) -> torch.Tensor:
+    """The mirrored pass's scores with its sides set to the unmirrored pass's, per limb group.
+
+    scores_back: (B, 14, h, w) the mirrored pass's scores in the image's frame (``unmirror_heatmaps``);
+    answer, answer_back: (B, 14, 2) px, each pass's own answer in the image's frame. Per photo and
+    ``skeleton.SIDE_GROUPS`` group, the group's right and left maps of ``scores_back`` trade places
+    where ``answer_back``, sides swapped, lies over ``margin_px`` closer to ``answer`` than as it is
+    (the sum of the group's six distances). Returns (B, 14, h, w).
+    """
+    out = scores_back.clone()
+    for group in SIDE_GROUPS.values():
+        same, other = list(group), list(FLIP_PERM[list(group)])
+        as_is = (answer_back[:, same] - answer[:, same]).norm(dim=-1).sum(dim=1)
+        swapped = (answer_back[:, other] - answer[:, same]).norm(dim=-1).sum(dim=1)
+        out[:, same] = torch.where((swapped < as_is - margin_px)[:, None, None, None],
+                                   scores_back[:, other], scores_back[:, same])
+    return out
 
 
 def joint_profiles(errors: np.ndarray, swapped: np.ndarray) -> dict[str, dict[str, float]]:
@@ -153,12 +176,16 @@ def main() -> None:
 
     decodes = {
         "one pass (the graph without the flip)": plain_2d,
+        "the mirrored pass alone": back(mirrored_back),
         "the flip: the two answers averaged": back(0.5 * (soft_argmax(h) + mirrored_back)),
         "the flip: the heatmap scores averaged (the graph, served)": served_2d,
         **{f"  scores x {t}": back(soft_argmax(t * scores) + shift) for t in TEMPERATURES},
         **{f"  scores, window r = {r} cells": back(windowed_soft_argmax(scores, r) + shift) for r in WINDOWS},
         **{f"  scores + top class prior, sigma {s:.0f} px": back(soft_argmax(
             scores + gaussian_prior(class_seen, s, *scores.shape[-2:])) + shift) for s in PRIOR_SIGMAS_PX},
+        **{f"  scores, the mirror's sides set to the other's, {m:.0f} px": back(soft_argmax(0.5 * (
+            h + sides_aligned(unmirror_heatmaps(h_m), soft_argmax(h), mirrored_back, m))) + shift)
+           for m in SIDE_MARGINS_PX},
     }
     rows = error_rows({name: pose.numpy() for name, pose in decodes.items()}, gt, visible)
     print(f"{args.weights}, zoom {served.zoom:.4f}: {len(gt)} photos of {args.include_ids.name}, 2D error px over the 13 joints")

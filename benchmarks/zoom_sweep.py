@@ -11,12 +11,15 @@ to it) built with each zoom (``models.ExportGraph``): the network sees the crop'
 centre enlarged (``models.zoom_centre``, the side rounded to a whole even
 number of px, so the zoom served is the row's) and its 2D answer is mapped
 back into the crop. 2D error over the 13 joints, on each half of the photos
-(file order) and per group as in the paper's Table 4.
+(file order) and per group as in the paper's Table 4. ``--pairs`` adds a row
+per pair of the zooms: their two answers averaged (a test-time ensemble over
+zooms, at twice the served graph's compute).
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 from pathlib import Path
@@ -56,13 +59,18 @@ def main() -> None:
     parser.add_argument("--include-ids", type=Path, default=REPO / "recipes" / "default" / "val_ids.json")
     parser.add_argument("--zooms", type=float, nargs="+", default=list(ZOOMS))
     parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--pairs", action="store_true", help="also each pair of zooms' answers averaged")
     args = parser.parse_args()
     ckpt = load_checkpoint(args.weights)
     if ckpt["head"] != "hybrid":
         parser.error(f"{args.weights} is a {ckpt['head']!r} model; this study needs the hybrid head")
     images, gt, visible = held_out_crops(args.lsp, read_id_list(args.include_ids))
     answers = zoomed_answers(ckpt, images, tuple(args.zooms), args.batch_size)
-    rows = error_rows({f"zoom {z:.4f} ({round(CROP_SIZE * z)} px)": a for z, a in answers.items()}, gt, visible)
+    named = {f"zoom {z:.4f} ({round(CROP_SIZE * z)} px)": a for z, a in answers.items()}
+    if args.pairs:
+        named.update({f"zooms {a:.4f} and {b:.4f}, answers averaged": 0.5 * (answers[a] + answers[b])
+                      for a, b in itertools.combinations(answers, 2)})
+    rows = error_rows(named, gt, visible)
     print(f"{args.weights}: {len(gt)} photos of {args.include_ids.name}, 2D error px over the 13 joints")
     print_rows("test-time zoom (side resized to, then the centre 220)", rows)
     print(json.dumps({"weights": str(args.weights), "zooms": rows}))

@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.flip_decodes import error_rows, gaussian_prior, joint_profiles, served_zoom, windowed_soft_argmax
+from benchmarks.flip_decodes import (error_rows, gaussian_prior, joint_profiles, served_zoom, sides_aligned,
+                                    windowed_soft_argmax)
+from shared.skeleton import FLIP_PERM, SIDE_GROUPS
 
 
 def test_the_window_keeps_the_top_cells_neighbourhood_only():
@@ -26,6 +28,23 @@ def test_the_prior_is_a_log_gaussian_about_each_joint_on_the_cell_centres():
     assert float(prior[0, 0, 1, 0]) == 0.0
     assert float(prior[0, 0, 1, 2]) == pytest.approx(-2.0)  # two cells (110 px) away: -(2 sigma)^2 / 2 sigma^2
     assert float(prior[0, 0, 2, 1]) == pytest.approx(-1.0)  # one cell along each axis
+
+
+def test_the_mirrored_pass_takes_the_unmirrored_sides_of_a_group_only_where_they_disagree_by_the_margin():
+    # Two photos. The unmirrored answer puts every joint at (10 j, 0). The mirrored one agrees on the
+    # arms in both, and on the legs of photo 0; on photo 1 its legs are the swap of the other's.
+    answer = torch.stack([torch.arange(14.0) * 10, torch.zeros(14)], dim=-1).expand(2, 14, 2)
+    answer_back = answer.clone()
+    legs = list(SIDE_GROUPS["legs"])
+    answer_back[1, legs] = answer[1, list(FLIP_PERM[legs])]
+    # Each map holds its own channel number, so the output names the channel it came from.
+    scores = torch.arange(14.0)[None, :, None, None].expand(2, 14, 3, 3).clone()
+    out = sides_aligned(scores, answer, answer_back, margin_px=0.0)
+    assert out[0, :, 0, 0].tolist() == list(range(14))  # agreeing: as it was
+    assert out[1, :, 0, 0].tolist() == [float(i) for i in [*FLIP_PERM[:6], *range(6, 14)]]  # legs traded
+    # The swap fits by 2 x (50 + 30 + 10) = 180 px summed over the six: a larger margin keeps the maps.
+    assert torch.equal(sides_aligned(scores, answer, answer_back, margin_px=180.0), scores)
+    assert torch.equal(sides_aligned(scores, answer, answer_back, margin_px=179.0), out)
 
 
 def test_error_profile_counts_the_visible_errors_of_each_joint():
