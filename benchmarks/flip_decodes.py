@@ -166,7 +166,9 @@ def main() -> None:
         for name, graph in (("served", served), ("plain", plain), ("class", class_means)):
             parts[name].append(graph(x)[3][:, 0])
     h, h_m, served_2d, plain_2d, class_2d = (torch.cat(parts[k]) for k in parts)
-    scores = 0.5 * (h + unmirror_heatmaps(h_m))
+    h_back = unmirror_heatmaps(h_m)  # the mirrored pass's scores in the image's frame
+    answer = soft_argmax(h)  # the unmirrored pass's own answer
+    scores = 0.5 * (h + h_back)
     shift = torch.tensor(FLIP_SHIFT_PX)
     mirrored_back = torch.from_numpy(mirror_pose(soft_argmax(h_m).numpy(), CROP_SIZE))
     class_seen = unzoom(class_2d, 1.0 / served.zoom)  # the class means in the frame the net saw
@@ -177,14 +179,14 @@ def main() -> None:
     decodes = {
         "one pass (the graph without the flip)": plain_2d,
         "the mirrored pass alone": back(mirrored_back),
-        "the flip: the two answers averaged": back(0.5 * (soft_argmax(h) + mirrored_back)),
+        "the flip: the two answers averaged": back(0.5 * (answer + mirrored_back)),
         "the flip: the heatmap scores averaged (the graph, served)": served_2d,
         **{f"  scores x {t}": back(soft_argmax(t * scores) + shift) for t in TEMPERATURES},
         **{f"  scores, window r = {r} cells": back(windowed_soft_argmax(scores, r) + shift) for r in WINDOWS},
         **{f"  scores + top class prior, sigma {s:.0f} px": back(soft_argmax(
             scores + gaussian_prior(class_seen, s, *scores.shape[-2:])) + shift) for s in PRIOR_SIGMAS_PX},
         **{f"  scores, the mirror's sides set to the other's, {m:.0f} px": back(soft_argmax(0.5 * (
-            h + sides_aligned(unmirror_heatmaps(h_m), soft_argmax(h), mirrored_back, m))) + shift)
+            h + sides_aligned(h_back, answer, mirrored_back, m))) + shift)
            for m in SIDE_MARGINS_PX},
     }
     rows = error_rows({name: pose.numpy() for name, pose in decodes.items()}, gt, visible)
