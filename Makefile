@@ -1,4 +1,4 @@
-# Entry points (DESIGN.md): make setup | make test | make demo
+# Entry points (DESIGN.md): make setup | make test | make demo | make openapi
 SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
@@ -9,12 +9,14 @@ STAMP := $(VENV)/.installed
 
 setup: $(STAMP)
 
-# Re-install when any requirements file changes. torch==2.13.0 is pinned in
-# requirements/train.txt (a CPU build where the machine provides one).
-$(STAMP): requirements/*.txt
+# The project installs from pyproject.toml, editable, with every optional group
+# (dev = infer + synth + train + the test tools). torch==2.13.0 is pinned in the
+# train group (a CPU build where the machine provides one). Re-installs when
+# pyproject.toml or a requirements file (the Dockerfiles' input) changes.
+$(STAMP): pyproject.toml requirements/*.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -r requirements/dev.txt
+	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $@
 
 test: setup
@@ -27,4 +29,4 @@ demo: setup
 	$(PY) -m scripts.demo $(DEMO_ARGS)
 
 openapi: setup
-	$(PY) scripts/gen_openapi.py
+	$(PY) -m scripts.gen_openapi

@@ -1,7 +1,7 @@
 """A hybrid model on the held-out real photos under warped variants of each crop.
 
-    python benchmarks/crop_variants.py
-    python benchmarks/crop_variants.py --model-dir models/default --lsp ../shared/data/lspet \\
+    python -m benchmarks.crop_variants
+    python -m benchmarks.crop_variants --model-dir models/default --lsp ../shared/data/lspet \\
         --include-ids recipes/default/val_ids.json
 
 Each held-out photo is cut out with the DESIGN box (1.4 x the joints'
@@ -23,19 +23,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # run as a script: make the repo's packages importable
-    sys.path.insert(0, str(REPO))
 
-from services.train.evaluate import OnnxPredictor, Predictor, evaluate_pool, format_table  # noqa: E402
-from shared.camera import BOX_SCALE, CROP_SIZE, apply_affine, zoom_affine  # noqa: E402
-from shared.sources import load_pool, read_id_list  # noqa: E402
+from services.train.evaluate import OnnxPredictor, Predictor, evaluate_pool, format_table
+from shared.camera import BOX_SCALE, CROP_SIZE, apply_affine, zoom_affine
+from shared.sources import load_pool, read_id_list
 
 #: (scale, dx px, dy px) variants.
 CROP_SIZES = ((1.0, 0, 0), (0.7, 0, 0), (0.8, 0, 0), (0.9, 0, 0), (1.1, 0, 0), (1.25, 0, 0))

@@ -1,7 +1,7 @@
 """A hybrid model's 2D pose on the held-out real photos under other decodes of its heatmaps.
 
-    python benchmarks/flip_decodes.py
-    python benchmarks/flip_decodes.py --weights models/default/weights.pt --lsp ../shared/data/lspet \\
+    python -m benchmarks.flip_decodes
+    python -m benchmarks.flip_decodes --weights models/default/weights.pt --lsp ../shared/data/lspet \\
         --include-ids recipes/default/val_ids.json --zoom 1.0545
 
 Each held-out photo is cut out with the DESIGN box (``services.train eval``'s
@@ -25,24 +25,21 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # run as a script: make the repo's packages importable
-    sys.path.insert(0, str(REPO))
 
-from services.train.evaluate import crop_pool_entries  # noqa: E402
-from services.train.fit import graph_from_checkpoint, load_checkpoint  # noqa: E402
-from services.train.models import (FLIP_SHIFT_PX, cell_centres, soft_argmax,  # noqa: E402
+from services.train.evaluate import crop_pool_entries
+from services.train.fit import graph_from_checkpoint, load_checkpoint
+from services.train.models import (FLIP_SHIFT_PX, cell_centres, soft_argmax,
                                    unmirror_heatmaps, unzoom)
-from shared.camera import CROP_SIZE  # noqa: E402
-from shared.metrics import GROSS_ERROR_PX, error_profile, group_errors, pose_2d_error  # noqa: E402
-from shared.skeleton import FLIP_PERM, JOINTS, SIDE_GROUPS  # noqa: E402
-from shared.sources import load_pool, mirror_pose, read_id_list  # noqa: E402
+from shared.camera import CROP_SIZE
+from shared.metrics import GROSS_ERROR_PX, error_profile, group_errors, pose_2d_error
+from shared.skeleton import FLIP_PERM, JOINTS, SIDE_GROUPS
+from shared.sources import load_pool, mirror_pose, read_id_list
 
 SWAP_MARGIN_PX = 20.0
 TEMPERATURES = (0.7, 0.85, 1.5, 2.0)

@@ -1,8 +1,8 @@
 """Load benchmark of the inference API: N concurrent clients posting a 220x220 JPEG crop.
 
-    python benchmarks/infer_load.py --fixture-model            # service overhead (tiny test model)
-    python benchmarks/infer_load.py --model-dir models/default # the real model
-    python benchmarks/infer_load.py --url http://127.0.0.1:8000
+    python -m benchmarks.infer_load --fixture-model            # service overhead (tiny test model)
+    python -m benchmarks.infer_load --model-dir models/default # the real model
+    python -m benchmarks.infer_load --url http://127.0.0.1:8000
 
 Without --url it starts ``uvicorn services.infer.app:app`` itself on a free
 loopback port (one worker) and stops it afterwards. Each client is a thread
@@ -19,7 +19,6 @@ import argparse
 import json
 import os
 import platform
-import sys
 import tempfile
 import threading
 import time
@@ -31,10 +30,8 @@ import httpx
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # run as a script: make the repo's packages importable
-    sys.path.insert(0, str(REPO))
 
-from scripts.processes import uvicorn_server  # noqa: E402
+from scripts.processes import uvicorn_server
 
 TARGET_P50_MS_AT_1 = 15.0
 TARGET_RPS_AT_8 = 50.0

@@ -1,6 +1,6 @@
 """How close can K pose classes get to real poses? A geometry-only floor, to choose K and the views.
 
-    python benchmarks/pose_coverage.py [--views 60] [--k 500 1000 2000 4000]
+    python -m benchmarks.pose_coverage [--views 60] [--k 500 1000 2000 4000]
 
 For the default recipe's MoCap library and its 1,200 poses (recipes/default/config.json),
 it draws views as synthesis does (``--views`` of them per pose), rolls their cameras
@@ -20,23 +20,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # run as a script: make the repo's packages importable
-    sys.path.insert(0, str(REPO))
 
-from services.train.classes import fit_pose_classes  # noqa: E402
-from services.train.data import Augment, draw_rolls  # noqa: E402
-from shared.camera import apply_affine, box_to_crop_affine, normalisation_box, roll_view, sample_views, view_pose  # noqa: E402
-from shared.clustering import nearest_2d  # noqa: E402
-from shared.mocap import build_library  # noqa: E402
-from shared.sources import read_id_list, read_lsp_annotations  # noqa: E402
-from shared.synthesis import select_poses  # noqa: E402
+from services.train.classes import fit_pose_classes
+from services.train.data import Augment, draw_rolls
+from shared.camera import apply_affine, box_to_crop_affine, normalisation_box, roll_view, sample_views, view_pose
+from shared.clustering import nearest_2d
+from shared.mocap import build_library
+from shared.sources import read_id_list, read_lsp_annotations
+from shared.synthesis import select_poses
 
 
 def real_poses(lsp: Path, ids: set[str]) -> tuple[np.ndarray, np.ndarray]:

@@ -1,11 +1,11 @@
 """Training and ONNX inference speed of every architecture on this machine.
 
-    python benchmarks/train_bench.py
-    python benchmarks/train_bench.py --steps 5 --batch-size 16 --num-classes 5000 --threads 2
-    python benchmarks/train_bench.py --archs compact --precision fp32 bf16
-    python benchmarks/train_bench.py --archs compact --context-blocks 0 3
-    python benchmarks/train_bench.py --archs compact --context-blocks 3 --backbone-blocks 0 1
-    python benchmarks/train_bench.py --archs compact --context-blocks 3 --backbone-blocks 2 \
+    python -m benchmarks.train_bench
+    python -m benchmarks.train_bench --steps 5 --batch-size 16 --num-classes 5000 --threads 2
+    python -m benchmarks.train_bench --archs compact --precision fp32 bf16
+    python -m benchmarks.train_bench --archs compact --context-blocks 0 3
+    python -m benchmarks.train_bench --archs compact --context-blocks 3 --backbone-blocks 0 1
+    python -m benchmarks.train_bench --archs compact --context-blocks 3 --backbone-blocks 2 \
         --global-context 1 --refine-blocks 0 3
 
 Per (architecture, head):
@@ -34,7 +34,6 @@ import argparse
 import itertools
 import json
 import platform
-import sys
 import tempfile
 import time
 import warnings
@@ -43,18 +42,16 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # run as a script: make the repo's packages importable
-    sys.path.insert(0, str(REPO))
 
-import onnxruntime as ort  # noqa: E402
-import torch  # noqa: E402
+import onnxruntime as ort
+import torch
 
-from services.train.config import BRANCH_PARTS  # noqa: E402
-from services.train.data import Augment, ShardStream, resolve_shards  # noqa: E402
-from services.train.export import export_onnx  # noqa: E402
-from services.train.fit import batch_loss, resolve_precision  # noqa: E402
-from services.train.models import ExportGraph, build_model  # noqa: E402
-from scripts.toydata import write_toy_shards  # noqa: E402
+from services.train.config import BRANCH_PARTS
+from services.train.data import Augment, ShardStream, resolve_shards
+from services.train.export import export_onnx
+from services.train.fit import batch_loss, resolve_precision
+from services.train.models import ExportGraph, build_model
+from scripts.toydata import write_toy_shards
 
 MODELS = tuple((arch, head) for arch in ("compact", "alexnet") for head in ("classifier", "hybrid", "regressor"))
 

@@ -1,7 +1,7 @@
 """The shipped weights on the held-out real photos at several test-time zooms.
 
-    python benchmarks/zoom_sweep.py
-    python benchmarks/zoom_sweep.py --weights models/default/weights.pt --lsp ../shared/data/lspet \\
+    python -m benchmarks.zoom_sweep
+    python -m benchmarks.zoom_sweep --weights models/default/weights.pt --lsp ../shared/data/lspet \\
         --include-ids recipes/default/val_ids.json --zooms 1 1.009 1.03 1.05 1.1 1.15 1.2
 
 Each held-out photo is cut out with the DESIGN box (``services.train eval``'s
@@ -21,20 +21,17 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # run as a script: make the repo's packages importable
-    sys.path.insert(0, str(REPO))
 
-from benchmarks.flip_decodes import error_rows, held_out_crops, print_rows  # noqa: E402
-from services.train.fit import graph_from_checkpoint, load_checkpoint  # noqa: E402
-from shared.camera import CROP_SIZE  # noqa: E402
-from shared.sources import read_id_list  # noqa: E402
+from benchmarks.flip_decodes import error_rows, held_out_crops, print_rows
+from services.train.fit import graph_from_checkpoint, load_checkpoint
+from shared.camera import CROP_SIZE
+from shared.sources import read_id_list
 
 ZOOMS = (1.0, 1.009, 1.03, 1.05, 1.1, 1.15, 1.2)
 

@@ -1,7 +1,7 @@
 """Write the OpenAPI documents of both APIs to openapi/*.json (``make openapi``).
 
-    python scripts/gen_openapi.py           # (re)write openapi/infer.json and openapi/synth.json
-    python scripts/gen_openapi.py --check   # exit 1, naming the files, when they drift from the code
+    python -m scripts.gen_openapi           # (re)write openapi/infer.json and openapi/synth.json
+    python -m scripts.gen_openapi --check   # exit 1, naming the files, when they drift from the code
 
 The apps are imported, not started: neither a model nor Redis is needed. The
 files are JSON with sorted keys, an indent of 2 and a trailing newline, so
@@ -17,8 +17,6 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # run as a script: make the repo's packages importable
-    sys.path.insert(0, str(REPO))
 
 OPENAPI_DIR = REPO / "openapi"
 #: document name -> "module:attribute" of its FastAPI app.
@@ -48,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
             path.write_text(text)
             print(f"wrote {path.relative_to(REPO)}")
     for path in drifted:
-        print(f"{path.relative_to(REPO)} drifts from the code: run python scripts/gen_openapi.py", file=sys.stderr)
+        print(f"{path.relative_to(REPO)} drifts from the code: run python -m scripts.gen_openapi", file=sys.stderr)
     return 1 if drifted else 0
 
 

@@ -12,11 +12,11 @@ import hashlib
 import io
 import json
 import os
-import subprocess
 import tarfile
 from collections import Counter
 from collections.abc import Iterator
 from functools import lru_cache
+from importlib import metadata
 from pathlib import Path
 
 import cv2
@@ -43,13 +43,15 @@ def chunk_range(chunk: int, shard_size: int, total: int) -> tuple[int, int]:
 
 @lru_cache(maxsize=1)
 def code_version() -> str:
-    """``shared.__version__``, plus ``+g<commit>`` when the code runs from a git checkout."""
+    """The installed ``mocap-synth`` distribution's version (package metadata).
+
+    ``shared.__version__`` when the code runs from a tree that is not installed;
+    the two agree, since pyproject.toml takes its version from ``shared.__version__``.
+    """
     try:
-        commit = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True,
-                                cwd=Path(shared.__file__).resolve().parents[1], timeout=5, check=True).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        commit = ""
-    return f"{shared.__version__}+g{commit}" if commit else shared.__version__
+        return metadata.version("mocap-synth")
+    except metadata.PackageNotFoundError:
+        return shared.__version__
 
 
 def sample_label(pose_2d: np.ndarray, pose_3d: np.ndarray, visibility: np.ndarray, **fields: object) -> dict:

@@ -12,9 +12,9 @@ from scripts.gen_openapi import APPS, OPENAPI_DIR, render_openapi
 @pytest.mark.parametrize("name", sorted(APPS))
 def test_committed_openapi_matches_the_code(name: str) -> None:
     path = OPENAPI_DIR / f"{name}.json"
-    assert path.is_file(), f"{path} is missing: run python scripts/gen_openapi.py"
+    assert path.is_file(), f"{path} is missing: run python -m scripts.gen_openapi"
     assert path.read_text() == render_openapi(APPS[name]), (
-        f"{path} drifts from the code: run python scripts/gen_openapi.py and commit the result")
+        f"{path} drifts from the code: run python -m scripts.gen_openapi and commit the result")
 
 
 def test_infer_operation_ids_are_stable() -> None:

@@ -6,6 +6,7 @@ bare environment with the in-repo default model.
 
 from __future__ import annotations
 
+from functools import lru_cache
 from pathlib import Path
 
 from pydantic import Field
@@ -36,3 +37,9 @@ class Settings(BaseSettings):
     max_concurrent_inferences: int = Field(
         0, ge=0, description="Requests decoding or in the model at once (threadpool slots); "
                              "0 means one per CPU core.")
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process's Settings, read from the environment once."""
+    return Settings()

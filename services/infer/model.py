@@ -106,6 +106,11 @@ def estimate_image(model: PoseModel, image: np.ndarray, k: int, pad: float = 1.0
     Raises InvalidInputError when k is not in 1..top_k.
     """
     model.check_k(k)
+    return _run_graph(model, image, k, pad)
+
+
+def _run_graph(model: PoseModel, image: np.ndarray, k: int, pad: float) -> tuple[dict, float]:
+    """``estimate_image`` for a k already checked against the model."""
     crop, affine = letterbox_image(image, pad)
     # One call: BGR -> RGB, HWC -> CHW, uint8 -> float32 0..255, batch axis.
     batch = cv2.dnn.blobFromImage(crop, swapRB=True)
@@ -122,16 +127,16 @@ def estimate_image(model: PoseModel, image: np.ndarray, k: int, pad: float = 1.0
 
 def estimate_upload(model: PoseModel, data: bytes, content_type: str | None, *, k: int, pad: float,
                     max_pixels: int, min_side: int) -> Estimate:
-    """Decode and validate uploaded bytes, then ``estimate_image``.
+    """Decode and validate uploaded bytes, then run the graph as ``estimate_image`` does.
 
-    Raises shared.errors.ImageDecodeError for a refused upload (see
-    shared.imaging) and InvalidInputError for k outside 1..top_k.
+    k must be in 1..top_k: the caller checks it once (``PoseModel.check_k``),
+    before the upload is read. Raises shared.errors.ImageDecodeError for a
+    refused upload (see shared.imaging).
     """
-    model.check_k(k)  # before decoding: a bad k costs nothing
     start = time.perf_counter()
     image = decode_image(data, content_type, max_pixels=max_pixels, min_side=min_side)
     decode_ms = (time.perf_counter() - start) * 1e3
-    result, model_ms = estimate_image(model, image, k, pad)
+    result, model_ms = _run_graph(model, image, k, pad)
     return Estimate(image=image, decode_ms=decode_ms, model_ms=model_ms, **result)
 
 

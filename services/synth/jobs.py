@@ -1,4 +1,8 @@
-"""Synthesis jobs: submission, the RQ chunk function, job state in Redis.
+"""Synthesis jobs, the API side: submission, status, listing, cancellation, job state in Redis.
+
+The worker side (the RQ chunk function, its failure callback and the input
+cache) is ``services.synth.chunks``. This module names it by import path
+only, so the API never imports the synthesis engine (or its numba kernels).
 
 A job of ``total = num_poses * views_per_pose`` images is split into chunks
 of one shard each, enqueued on the ``synth`` RQ queue. Chunk ``c`` covers the
@@ -24,7 +28,8 @@ idempotent, so a re-run of the last chunk does no harm.
 
 Paths in a spec are stored as given (relative); each process resolves them
 under its own SYNTH_DATA_ROOT / SYNTH_OUTPUT_ROOT, so hosts may mount the
-roots at different places.
+roots at different places: the API once at submission (``resolve_spec_paths``,
+which also checks that the sources exist), a worker once per chunk it runs.
 """
 
 from __future__ import annotations
@@ -32,26 +37,27 @@ from __future__ import annotations
 import logging
 import time
 import uuid
-from collections import Counter, OrderedDict
-from collections.abc import Callable
 from pathlib import Path
 
 import redis
-from rq import Callback, Queue, Retry, get_current_job
-from rq.exceptions import AbandonedJobError, InvalidJobOperation
+from rq import Callback, Queue, Retry
+from rq.exceptions import InvalidJobOperation
 from rq.job import Job
 from rq.job import JobStatus as RqStatus
 
+from services.synth.config import Settings
+from services.synth.schemas import ChunkError, JobState, JobStatus, Progress, SynthesisSpec, Timings
 from shared.errors import DataSourceError, InvalidInputError, PoseError
 from shared.paths import resolve_under
-from shared.shards import SHARD_SUFFIX, TMP_MARK, chunk_range, code_version, shard_name, write_manifest
-from services.synth.config import Settings, get_settings
-from services.synth.schemas import ChunkError, JobState, JobStatus, Progress, SynthesisSpec, Timings
+from shared.shards import shard_name
 
 log = logging.getLogger(__name__)
 
 JOBS_KEY = "synth:jobs"
 MAX_ERRORS_KEPT = 50
+#: The worker side's RQ functions, by import path.
+RUN_CHUNK = "services.synth.chunks.run_chunk"
+ON_CHUNK_FAILURE = "services.synth.chunks.on_chunk_failure"
 
 
 class UnknownJobError(PoseError):
@@ -140,6 +146,14 @@ def record_error(conn: redis.Redis, job_id: str, chunk: int, message: str, attem
         pipe.execute()
 
 
+def mark_chunk_done(conn: redis.Redis, job_id: str, chunk: int, images: int, seconds: float, ttl_s: int) -> int:
+    """Add ``chunk`` to the job's done set, counting its images and time the first time only.
+
+    Returns the number of done chunks, or -1 when the job record is gone.
+    """
+    return int(conn.eval(_CHUNK_DONE, 2, job_key(job_id), done_key(job_id), chunk, images, seconds, ttl_s))
+
+
 # --- paths --------------------------------------------------------------------------------------
 
 def resolve_spec_paths(spec: SynthesisSpec, settings: Settings, check_exists: bool = True
@@ -207,11 +221,11 @@ def submit_job(conn: redis.Redis, settings: Settings, spec: SynthesisSpec) -> st
     queue = Queue(settings.queue, connection=conn)
     chunks = [
         Queue.prepare_data(
-            run_chunk, (job_id, c), job_id=chunk_job_id(job_id, c),
+            RUN_CHUNK, (job_id, c), job_id=chunk_job_id(job_id, c),
             description=f"synth {job_id} chunk {c}/{spec.num_chunks}",
             timeout=settings.chunk_timeout_s,
             retry=Retry(max=settings.chunk_retries) if settings.chunk_retries else None,
-            on_failure=Callback(on_chunk_failure),
+            on_failure=Callback(ON_CHUNK_FAILURE),
             result_ttl=settings.job_ttl_s, failure_ttl=settings.job_ttl_s,
         )
         for c in range(spec.num_chunks)
@@ -317,154 +331,3 @@ def drop_queued_chunks(conn: redis.Redis, job_id: str) -> int:
             except InvalidJobOperation:
                 pass
     return dropped
-
-
-# --- the worker side ------------------------------------------------------------------------------
-
-class InputCache:
-    """Loaded pose libraries and matcher-ready pools, kept across chunks in one worker process.
-
-    Keyed by the resolved (format, path) source lists (and the pool options),
-    least recently used first out. ``loads`` counts actual loads per kind, so
-    a test can check that a second chunk of the same job loaded nothing.
-    The loaders are imported on first use: the API imports this module too,
-    and never needs the synthesis engine (or its numba kernels).
-    """
-
-    def __init__(self, maxsize: int = 2) -> None:
-        self.maxsize = maxsize
-        self._items: OrderedDict[tuple, object] = OrderedDict()
-        self.loads: Counter[str] = Counter()
-
-    def get(self, kind: str, key: tuple, load: Callable[[], object]) -> object:
-        full_key = (kind, *key)
-        if full_key in self._items:
-            self._items.move_to_end(full_key)
-            return self._items[full_key]
-        t0 = time.perf_counter()
-        value = load()
-        self.loads[kind] += 1
-        log.info("loaded %s %s: %d entries in %.2f s", kind, key, len(value), time.perf_counter() - t0)
-        self._items[full_key] = value
-        while len(self._items) > 2 * self.maxsize:  # a library and a pool per source set
-            self._items.popitem(last=False)
-        return value
-
-    def library(self, sources: list[tuple[str, Path]]):
-        from shared.mocap import build_library
-        return self.get("library", tuple((f, str(p)) for f, p in sources), lambda: build_library(sources))
-
-    def index(self, sources: list[tuple[str, Path]], mirror: bool, max_images: int | None):
-        from shared.matching import build_index
-        from shared.sources import load_pool
-
-        def load():
-            return build_index(load_pool(sources, mirror=mirror, max_images=max_images))
-        return self.get("index", (tuple((f, str(p)) for f, p in sources), mirror, max_images), load)
-
-    def clear(self) -> None:
-        self._items.clear()
-        self.loads.clear()
-
-
-# One per process: SynthWorker runs chunks in the worker process itself, so
-# this outlives a chunk. The worker sets maxsize from SYNTH_CACHE_SIZE.
-INPUTS = InputCache()
-
-
-def _connection(settings: Settings) -> redis.Redis:
-    job = get_current_job()
-    return job.connection if job is not None else redis.Redis.from_url(settings.redis_url)
-
-
-def run_chunk(job_id: str, chunk: int) -> dict:
-    """RQ job: synthesise chunk ``chunk`` of job ``job_id`` into its shard.
-
-    Returns {"shard", "images", "seconds"} or {"skipped": state} when the job
-    is already cancelled, failed or gone. Raises DataSourceError when a source
-    is missing or unreadable (the failure callback fails the job).
-    """
-    from shared.synthesis import write_shard  # worker-only, see InputCache
-
-    settings = get_settings()
-    conn = _connection(settings)
-    t0 = time.time()
-    state = transition(conn, job_id, JobState.running, (JobState.queued,), started_at=t0)
-    if state is not JobState.running:
-        log.info("job %s chunk %d skipped: job is %s", job_id, chunk, state and state.value)
-        return {"skipped": state.value if state else "missing"}
-    h = conn.hmget(job_key(job_id), "spec", "total", "num_chunks")
-    spec = SynthesisSpec.model_validate_json(h[0])
-    total, num_chunks = int(h[1]), int(h[2])
-    mocap, images, output = resolve_spec_paths(spec, settings)
-    library = INPUTS.library(mocap)
-    index = INPUTS.index(images, spec.mirror, spec.max_images)
-
-    start, stop = chunk_range(chunk, spec.shard_size, total)
-    path = output / shard_name(chunk)
-    count = write_shard(path, library, index, spec.seed, spec.num_poses, spec.views_per_pose, start, stop)
-    seconds = time.time() - t0
-    done = conn.eval(_CHUNK_DONE, 2, job_key(job_id), done_key(job_id), chunk, count, seconds,
-                     settings.job_ttl_s)
-    if done == num_chunks:
-        finalise_job(conn, job_id, settings, inputs={"library_poses": len(library), "pool_entries": len(index.pool)})
-    return {"shard": path.name, "images": count, "seconds": round(seconds, 3)}
-
-
-def finalise_job(conn: redis.Redis, job_id: str, settings: Settings, inputs: dict | None = None) -> dict | None:
-    """Write manifest.json and mark the job finished (idempotent; no-op unless the job is running).
-
-    Returns the manifest written, or None when the job is not running.
-    """
-    h = conn.hmget(job_key(job_id), "spec", "state", "total", "num_chunks")
-    if h[1] is None or h[1].decode() != JobState.running.value:
-        return None
-    spec = SynthesisSpec.model_validate_json(h[0])
-    total, num_chunks = int(h[2]), int(h[3])
-    _, _, output = resolve_spec_paths(spec, settings, check_exists=False)
-    shards = [output / shard_name(c) for c in range(num_chunks)]
-    missing = [s.name for s in shards if not s.is_file()]
-    if missing:
-        raise DataSourceError(spec.output, f"finished chunks but shards missing: {missing[:5]}")
-    # Leftovers of chunks whose worker died mid-shard: never visible as shards, but clutter.
-    for tmp in output.glob(f"shard-*{SHARD_SUFFIX}{TMP_MARK}*"):
-        tmp.unlink(missing_ok=True)
-    counts = {"images": total, "shards": num_chunks, "num_poses": spec.num_poses,
-              "views_per_pose": spec.views_per_pose, **(inputs or {})}
-    manifest = write_manifest(output, spec.model_dump(mode="json"), counts, shards, code_version())
-    manifest_path = f"{spec.output}/manifest.json"
-    transition(conn, job_id, JobState.finished, (JobState.running,), ended_at=time.time(),
-               manifest=manifest_path)
-    log.info("job %s finished: %d images in %d shards", job_id, total, num_chunks)
-    return manifest
-
-
-# Errors that a retry cannot fix: the same files give the same answer.
-PERMANENT_ERRORS = (DataSourceError, InvalidInputError)
-
-
-def on_chunk_failure(job: Job, connection: redis.Redis, exc_type, exc_value, tb) -> None:
-    """RQ failure callback of a chunk (an exception, a timeout, or an abandoned run).
-
-    Records the error in the job status. A permanent error (missing or bad
-    source) fails the job at once; any other error fails it when the chunk
-    has no retries left. A failed job's queued chunks are dropped.
-    """
-    job_id, chunk = job.args
-    try:
-        if isinstance(exc_value, PERMANENT_ERRORS):
-            # RQ reads retries_left after this callback: 0 means no retry of a doomed chunk.
-            job.retries_left = 0
-        attempts_left = job.retries_left or 0
-        if isinstance(exc_value, AbandonedJobError):
-            message = "worker died while running the chunk (abandoned)"
-        else:
-            message = f"{exc_type.__name__}: {exc_value}"
-        record_error(connection, job_id, chunk, message, attempts_left, get_settings().job_ttl_s)
-        if attempts_left == 0:
-            state = transition(connection, job_id, JobState.failed, (JobState.queued, JobState.running),
-                               ended_at=time.time(), failure=f"chunk {chunk}: {message}")
-            if state is JobState.failed:
-                drop_queued_chunks(connection, job_id)
-    except redis.RedisError:
-        log.exception("job %s chunk %d: could not record failure", job_id, chunk)

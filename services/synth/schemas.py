@@ -123,14 +123,3 @@ class JobStatus(BaseModel):
 
 class JobList(BaseModel):
     jobs: list[JobStatus]
-
-
-class Problem(BaseModel):
-    """RFC 9457 problem details (``application/problem+json``); extensions may follow."""
-
-    model_config = ConfigDict(extra="allow")
-    type: str = Field(description="URI of the problem type; 'about:blank' for plain HTTP errors.")
-    title: str
-    status: int
-    detail: str
-    instance: str | None = None

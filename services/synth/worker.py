@@ -2,7 +2,7 @@
 
 The worker runs chunks in its own process (a SimpleWorker, no fork per job),
 so the pose library and the matcher-ready 2D pool that a chunk loads stay in
-``jobs.INPUTS`` and later chunks of the same source set reuse them; loading
+``chunks.INPUTS`` and later chunks of the same source set reuse them; loading
 and indexing the pool is the slow part, and it happens once per worker and
 source set, not once per chunk.
 
@@ -41,7 +41,7 @@ from rq.executions import Execution
 from rq.job import Job
 from rq.registry import StartedJobRegistry
 
-from services.synth import jobs
+from services.synth import chunks
 from services.synth.config import Settings, get_settings
 
 log = logging.getLogger(__name__)
@@ -143,7 +143,7 @@ def expire_dead_leases(queue: Queue, hostname: str | None = None) -> int:
 
 def build_worker(settings: Settings, connection: redis.Redis, name: str | None = None) -> SynthWorker:
     """A SynthWorker on ``settings.queue`` with the lease and maintenance timings of ``settings``."""
-    jobs.INPUTS.maxsize = settings.cache_size
+    chunks.INPUTS.maxsize = settings.cache_size
     return SynthWorker(
         [settings.queue], connection=connection, name=name,
         heartbeat_s=settings.heartbeat_s, lease_s=settings.lease_s,

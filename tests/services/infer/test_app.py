@@ -17,7 +17,7 @@ import httpx
 import numpy as np
 import pytest
 
-from services.infer.app import EXAMPLE_ESTIMATE, EstimateResponse
+from services.infer.schemas import EXAMPLE_ESTIMATE, EstimateResponse
 from shared.skeleton import JOINTS
 from tests.fixtures.infer.make_model import MEAN, STD, example_crop, make_params
 from tests.services.infer.support import encode, upload, uniform

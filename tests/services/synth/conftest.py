@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import redis
 
-from services.synth import jobs
+from services.synth import chunks
 from services.synth.config import Settings, get_settings
 from services.synth.worker import build_worker
 from tests.services.synth.support import SYNTH_FIXTURE
@@ -46,10 +46,10 @@ def settings(synth_env, monkeypatch) -> Settings:
     for key, value in synth_env.items():
         monkeypatch.setenv(key, value)
     get_settings.cache_clear()
-    jobs.INPUTS.clear()
+    chunks.INPUTS.clear()
     yield get_settings()
     get_settings.cache_clear()
-    jobs.INPUTS.clear()
+    chunks.INPUTS.clear()
 
 
 @pytest.fixture

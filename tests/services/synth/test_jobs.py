@@ -13,7 +13,7 @@ from rq import Queue
 from rq.job import Job
 from rq.job import JobStatus as RqStatus
 
-from services.synth import jobs
+from services.synth import chunks, jobs
 from services.synth.schemas import ImageSource, JobState, MocapSource, SynthesisSpec
 from shared.errors import DataSourceError, InvalidInputError, PathOutsideRootError
 from shared.shards import chunk_range, code_version, iter_shard, list_shards, sha256_file
@@ -85,10 +85,10 @@ def test_status_of_unknown_job_raises(conn):
 def test_chunk_run_twice_rewrites_the_same_bytes_and_counts_once(conn, settings, work):
     job_id, _ = submit(conn, settings)
     shard = settings.output_root / "run-a" / "shard-00001.tar"
-    result = jobs.run_chunk(job_id, 1)
+    result = chunks.run_chunk(job_id, 1)
     assert (result["shard"], result["images"]) == (shard.name, 8)
     first = sha256_file(shard)
-    jobs.run_chunk(job_id, 1)
+    chunks.run_chunk(job_id, 1)
     assert sha256_file(shard) == first
     status = jobs.get_status(conn, job_id)
     assert status.state is JobState.running
@@ -102,7 +102,7 @@ def test_chunk_run_twice_rewrites_the_same_bytes_and_counts_once(conn, settings,
 
 def test_chunk_holds_the_global_image_numbers_of_its_range(conn, settings):
     job_id, _ = submit(conn, settings)
-    jobs.run_chunk(job_id, 2)
+    chunks.run_chunk(job_id, 2)
     samples = list(iter_shard(settings.output_root / "run-a" / "shard-00002.tar"))
     assert [k for k, _, _ in samples] == [sample_key(n) for n in range(16, 20)]
     for _, jpeg, label in samples:
@@ -129,18 +129,18 @@ def test_finalising_twice_changes_nothing(conn, settings, work):
     job_id, _ = submit(conn, settings)
     work()
     before = (settings.output_root / "run-a" / "manifest.json").read_bytes()
-    assert jobs.finalise_job(conn, job_id, settings) is None  # no longer running: a no-op
+    assert chunks.finalise_job(conn, job_id, settings) is None  # no longer running: a no-op
     assert (settings.output_root / "run-a" / "manifest.json").read_bytes() == before
 
 
 def test_cancelled_job_runs_no_more_chunks(conn, settings, work):
     job_id, _ = submit(conn, settings)
-    jobs.run_chunk(job_id, 0)
+    chunks.run_chunk(job_id, 0)
     status = jobs.cancel_job(conn, settings, job_id)
     assert status.state is JobState.cancelled and status.shards == ["shard-00000.tar"]
     assert [Job.fetch(jobs.chunk_job_id(job_id, c), connection=conn).get_status() for c in (1, 2)] \
         == [RqStatus.CANCELED] * 2
-    assert jobs.run_chunk(job_id, 1) == {"skipped": "cancelled"}  # a chunk that raced the cancel
+    assert chunks.run_chunk(job_id, 1) == {"skipped": "cancelled"}  # a chunk that raced the cancel
     work()
     assert [p.name for p in list_shards(settings.output_root / "run-a")] == ["shard-00000.tar"]
     assert not (settings.output_root / "run-a" / "manifest.json").exists()

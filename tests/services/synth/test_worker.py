@@ -11,7 +11,7 @@ import threading
 
 from rq import Queue
 
-from services.synth import jobs
+from services.synth import chunks, jobs
 from services.synth.schemas import JobState, SynthesisSpec
 from services.synth.worker import expire_dead_leases
 from shared.shards import TMP_MARK, iter_shard, list_shards
@@ -32,11 +32,11 @@ def test_inputs_are_loaded_once_per_source_set(conn, settings, work):
     second = submit(conn, settings, output="b", seed=3)
     work()
     assert state_of(conn, first) is state_of(conn, second) is JobState.finished
-    assert jobs.INPUTS.loads == {"library": 1, "index": 1}  # 6 chunks, one load of each
+    assert chunks.INPUTS.loads == {"library": 1, "index": 1}  # 6 chunks, one load of each
     third = submit(conn, settings, output="c", max_images=4)  # another pool, the same library
     work()
     assert state_of(conn, third) is JobState.finished
-    assert jobs.INPUTS.loads == {"library": 1, "index": 2}
+    assert chunks.INPUTS.loads == {"library": 1, "index": 2}
 
 
 def test_killed_worker_chunk_is_recovered_without_duplicates(conn, settings, synth_env, tmp_path):
