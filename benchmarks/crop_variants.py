@@ -28,12 +28,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-
-from services.train.evaluate import OnnxPredictor, Predictor, evaluate_pool, format_table
+from services.train.evaluation import evaluate_pool, format_table
+from services.train.predictors import OnnxPredictor, Predictor
 from shared.camera import BOX_SCALE, CROP_SIZE, apply_affine, zoom_affine
 from shared.sources import load_pool, read_id_list
 
+
+REPO = Path(__file__).resolve().parents[1]
 #: (scale, dx px, dy px) variants.
 CROP_SIZES = ((1.0, 0, 0), (0.7, 0, 0), (0.8, 0, 0), (0.9, 0, 0), (1.1, 0, 0), (1.25, 0, 0))
 ZOOMS = ((1.0, 0, 0), (0.9, 0, 0), (1.1, 0, 0))

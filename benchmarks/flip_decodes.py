@@ -30,17 +30,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-
-from services.train.evaluate import crop_pool_entries
-from services.train.fit import graph_from_checkpoint, load_checkpoint
-from services.train.models import (FLIP_SHIFT_PX, cell_centres, soft_argmax,
-                                   unmirror_heatmaps, unzoom)
+from shared.crops import crop_pool_entries
+from services.train.checkpoint import graph_from_checkpoint, load_checkpoint
+from services.train.graph import FLIP_SHIFT_PX, ExportGraph, unmirror_heatmaps, unzoom
+from services.train.models import cell_centres, soft_argmax
 from shared.camera import CROP_SIZE
 from shared.metrics import GROSS_ERROR_PX, error_profile, group_errors, pose_2d_error
 from shared.skeleton import FLIP_PERM, JOINTS, SIDE_GROUPS
 from shared.sources import load_pool, mirror_pose, read_id_list
 
+
+REPO = Path(__file__).resolve().parents[1]
 SWAP_MARGIN_PX = 20.0
 TEMPERATURES = (0.7, 0.85, 1.5, 2.0)
 WINDOWS = (1, 3, 6)
@@ -136,48 +136,50 @@ def served_zoom(weights: Path) -> float:
     return float(json.loads(card.read_text()).get("test_time_zoom", 1.0)) if card.is_file() else 1.0
 
 
-@torch.no_grad()
-def main() -> None:
+def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", type=Path, default=REPO / "models" / "default" / "weights.pt")
     parser.add_argument("--lsp", type=Path, default=REPO.parent / "shared" / "data" / "lspet")
     parser.add_argument("--include-ids", type=Path, default=REPO / "recipes" / "default" / "val_ids.json")
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--zoom", type=float, help="test-time zoom (default: the card's beside --weights, else 1)")
-    args = parser.parse_args()
-    ckpt = load_checkpoint(args.weights)
-    zoom = served_zoom(args.weights) if args.zoom is None else args.zoom
-    served, _ = graph_from_checkpoint(ckpt, top_k=1, flip=True, zoom=zoom)
-    plain, _ = graph_from_checkpoint(ckpt, top_k=1, zoom=zoom)
-    class_means, _ = graph_from_checkpoint(ckpt, top_k=1, refine=False, flip=True, zoom=zoom)
-    if served.net.head_type != "hybrid":
-        parser.error(f"{args.weights} is a {served.net.head_type!r} model; this study needs the hybrid head")
-    images, gt, visible = held_out_crops(args.lsp, read_id_list(args.include_ids))
+    return parser.parse_args()
 
-    parts: dict[str, list[torch.Tensor]] = {"h": [], "h_m": [], "served": [], "plain": [], "class": []}
-    for start in range(0, len(images), args.batch_size):
-        x = images[start:start + args.batch_size]
+
+@torch.no_grad()
+def run_passes(graphs: dict[str, ExportGraph], images: torch.Tensor, batch_size: int) -> dict[str, torch.Tensor]:
+    """The served graph's two heatmap passes ("h", "h_m": as given and mirrored, as the net saw them) and
+    each graph's top-1 2D answer (by name), over all images."""
+    served = graphs["served"]
+    parts: dict[str, list[torch.Tensor]] = {"h": [], "h_m": [], **{name: [] for name in graphs}}
+    for start in range(0, len(images), batch_size):
+        x = images[start:start + batch_size]
         seen = served.seen(x)
         parts["h"].append(served.net(seen, heatmaps=True)[1])
         parts["h_m"].append(served.net(torch.flip(seen, dims=[3]), heatmaps=True)[1])
-        for name, graph in (("served", served), ("plain", plain), ("class", class_means)):
+        for name, graph in graphs.items():
             parts[name].append(graph(x)[3][:, 0])
-    h, h_m, served_2d, plain_2d, class_2d = (torch.cat(parts[k]) for k in parts)
+    return {k: torch.cat(v) for k, v in parts.items()}
+
+
+def decodes_of(out: dict[str, torch.Tensor], zoom: float) -> dict[str, torch.Tensor]:
+    """The rows of the table: each decode of the passes ``run_passes`` gave, in the crop's frame (px)."""
+    h, h_m = out["h"], out["h_m"]
     h_back = unmirror_heatmaps(h_m)  # the mirrored pass's scores in the image's frame
     answer = soft_argmax(h)  # the unmirrored pass's own answer
     scores = 0.5 * (h + h_back)
     shift = torch.tensor(FLIP_SHIFT_PX)
     mirrored_back = torch.from_numpy(mirror_pose(soft_argmax(h_m).numpy(), CROP_SIZE))
-    class_seen = unzoom(class_2d, 1.0 / served.zoom)  # the class means in the frame the net saw
+    class_seen = unzoom(out["class"], 1.0 / zoom)  # the class means in the frame the net saw
 
     def back(pose: torch.Tensor) -> torch.Tensor:  # a decode of the heatmaps, from the frame the net saw
-        return unzoom(pose, served.zoom)
+        return unzoom(pose, zoom)
 
-    decodes = {
-        "one pass (the graph without the flip)": plain_2d,
+    return {
+        "one pass (the graph without the flip)": out["plain"],
         "the mirrored pass alone": back(mirrored_back),
         "the flip: the two answers averaged": back(0.5 * (answer + mirrored_back)),
-        "the flip: the heatmap scores averaged (the graph, served)": served_2d,
+        "the flip: the heatmap scores averaged (the graph, served)": out["served"],
         **{f"  scores x {t}": back(soft_argmax(t * scores) + shift) for t in TEMPERATURES},
         **{f"  scores, window r = {r} cells": back(windowed_soft_argmax(scores, r) + shift) for r in WINDOWS},
         **{f"  scores + top class prior, sigma {s:.0f} px": back(soft_argmax(
@@ -186,20 +188,38 @@ def main() -> None:
             h + sides_aligned(h_back, answer, mirrored_back, m))) + shift)
            for m in SIDE_MARGINS_PX},
     }
-    rows = error_rows({name: pose.numpy() for name, pose in decodes.items()}, gt, visible)
-    print(f"{args.weights}, zoom {served.zoom:.4f}: {len(gt)} photos of {args.include_ids.name}, 2D error px over the 13 joints")
-    print_rows("decode", rows)
 
-    served_np = served_2d.numpy()
-    profile = joint_profiles(pose_2d_error(served_np, gt, visible),
-                             pose_2d_error(served_np[:, list(FLIP_PERM)], gt, visible))
+
+def print_profile(profile: dict[str, dict[str, float]]) -> None:
+    """``joint_profiles`` as a table, one line per joint."""
     print(f"\nthe served answer per joint: mean and median px, share over {GROSS_ERROR_PX:.0f} px and their share of "
           f"the sum, share where the other side's joint is over {SWAP_MARGIN_PX:.0f} px closer")
     for name, p in profile.items():
         print(f"{name:11s} {p['mean']:6.1f} {p['median']:6.1f} {100 * p['gross_share']:6.1f} % "
               f"{100 * p['gross_error_share']:6.1f} % {100 * p['swap']:6.1f} %")
-    print(json.dumps({"weights": str(args.weights), "zoom": served.zoom, "decodes": rows, "profile": profile}))
 
+
+def main() -> None:
+    args = parse_args()
+    ckpt = load_checkpoint(args.weights)
+    zoom = served_zoom(args.weights) if args.zoom is None else args.zoom
+    graphs = {"served": graph_from_checkpoint(ckpt, top_k=1, flip=True, zoom=zoom)[0],
+              "plain": graph_from_checkpoint(ckpt, top_k=1, zoom=zoom)[0],
+              "class": graph_from_checkpoint(ckpt, top_k=1, refine=False, flip=True, zoom=zoom)[0]}
+    served = graphs["served"]
+    if served.net.head_type != "hybrid":
+        raise SystemExit(f"{args.weights} is a {served.net.head_type!r} model; this study needs the hybrid head")
+    images, gt, visible = held_out_crops(args.lsp, read_id_list(args.include_ids))
+    out = run_passes(graphs, images, args.batch_size)
+    rows = error_rows({name: pose.numpy() for name, pose in decodes_of(out, served.zoom).items()}, gt, visible)
+    print(f"{args.weights}, zoom {served.zoom:.4f}: {len(gt)} photos of {args.include_ids.name}, "
+          "2D error px over the 13 joints")
+    print_rows("decode", rows)
+    served_np = out["served"].numpy()
+    profile = joint_profiles(pose_2d_error(served_np, gt, visible),
+                             pose_2d_error(served_np[:, list(FLIP_PERM)], gt, visible))
+    print_profile(profile)
+    print(json.dumps({"weights": str(args.weights), "zoom": served.zoom, "decodes": rows, "profile": profile}))
 
 if __name__ == "__main__":
     main()

@@ -29,10 +29,10 @@ import cv2
 import httpx
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-
 from scripts.processes import uvicorn_server
 
+
+REPO = Path(__file__).resolve().parents[1]
 TARGET_P50_MS_AT_1 = 15.0
 TARGET_RPS_AT_8 = 50.0
 
@@ -129,7 +129,7 @@ def main(argv: list[str] | None = None) -> None:
         else:
             model_dir = args.model_dir
             if args.fixture_model:
-                from tests.fixtures.infer.make_model import build_model_dir
+                from scripts.fixture_model import build_model_dir
                 model_dir = build_model_dir(Path(tmp) / "model")
             if not (model_dir / "model.onnx").is_file():
                 raise SystemExit(f"no model in {model_dir}: pass --model-dir, --fixture-model or --url")

@@ -25,16 +25,17 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-
 from services.train.classes import fit_pose_classes
-from services.train.data import Augment, draw_rolls
+from services.train.augment import Augment, draw_rolls
 from shared.camera import apply_affine, box_to_crop_affine, normalisation_box, roll_view, sample_views, view_pose
 from shared.clustering import nearest_2d
 from shared.mocap import build_library
-from shared.sources import read_id_list, read_lsp_annotations
+from shared.annotations import read_lsp_annotations
+from shared.sources import read_id_list
 from shared.synthesis import select_poses
 
+
+REPO = Path(__file__).resolve().parents[1]
 
 def real_poses(lsp: Path, ids: set[str]) -> tuple[np.ndarray, np.ndarray]:
     """The held-out photos' annotated 2D poses in their DESIGN box: ((N, 14, 2) px, (N, 14) bool)."""

@@ -1,7 +1,7 @@
 """Speed of the whole synthesis path in one process, one thread, exact search.
 
-    python benchmarks/synth_bench.py --pool 18000 --images 300
-    python benchmarks/synth_bench.py --pool 80000 --images 300
+    python -m benchmarks.synth_bench --pool 18000 --images 300
+    python -m benchmarks.synth_bench --pool 80000 --images 300
 
 Per image: a MoCap pose from a random view (``camera.view_pose``), the exact
 per-joint search (``matching.search``), probability maps and index map,
@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import sys
 import time
 from pathlib import Path
 
@@ -35,15 +34,13 @@ import cv2
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # run as a script: make the repo's packages importable
-    sys.path.insert(0, str(REPO))
 
-from shared.camera import sample_views, view_pose  # noqa: E402
-from shared.matching import build_index  # noqa: E402
-from shared.shards import encode_jpeg  # noqa: E402
-from shared.skeleton import NUM_JOINTS  # noqa: E402
-from shared.sources import Pool  # noqa: E402
-from shared.synthesis import compose_image  # noqa: E402
+from shared.camera import sample_views, view_pose
+from shared.matching import build_index
+from shared.shards import encode_jpeg
+from shared.skeleton import NUM_JOINTS
+from shared.sources import Pool
+from shared.synthesis import compose_image
 
 DATA = REPO.parent / "shared" / "data"
 REPLICA_JITTER_PX = 1.5

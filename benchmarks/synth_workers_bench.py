@@ -1,7 +1,7 @@
 """Throughput of a real synthesis job with 1 and then 2 worker processes.
 
-    python benchmarks/synth_workers_bench.py                 # 400 images, shards of 50
-    python benchmarks/synth_workers_bench.py --images 800 --shard-size 100 --workers 1 2 4
+    python -m benchmarks.synth_workers_bench                 # 400 images, shards of 50
+    python -m benchmarks.synth_workers_bench --images 800 --shard-size 100 --workers 1 2 4
 
 For each worker count N: start N ``python -m services.synth.worker``
 processes on a fresh queue, run a warm-up job (so every worker has compiled
@@ -30,14 +30,12 @@ import uuid
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # run as a script: make the repo's packages importable
-    sys.path.insert(0, str(REPO))
 
-import redis  # noqa: E402
+import redis
 
-from services.synth import jobs  # noqa: E402
-from services.synth.config import Settings  # noqa: E402
-from services.synth.schemas import SynthesisSpec  # noqa: E402
+from services.synth import jobs
+from services.synth.config import Settings
+from services.synth.schemas import SynthesisSpec
 
 SHARED_DATA = REPO.parent / "shared" / "data"
 FIXTURE = REPO / "tests" / "fixtures" / "synth"

@@ -41,18 +41,21 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-
 import onnxruntime as ort
 import torch
 
 from services.train.config import BRANCH_PARTS
-from services.train.data import Augment, ShardStream, resolve_shards
+from services.train.augment import Augment
+from services.train.data import ShardStream, resolve_shards
 from services.train.export import export_onnx
-from services.train.fit import batch_loss, resolve_precision
-from services.train.models import ExportGraph, build_model
+from services.train.losses import batch_loss
+from services.train.runtime import resolve_precision
+from services.train.graph import ExportGraph
+from services.train.models import build_model
 from scripts.toydata import write_toy_shards
 
+
+REPO = Path(__file__).resolve().parents[1]
 MODELS = tuple((arch, head) for arch in ("compact", "alexnet") for head in ("classifier", "hybrid", "regressor"))
 
 

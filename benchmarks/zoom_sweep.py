@@ -26,13 +26,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-
 from benchmarks.flip_decodes import error_rows, held_out_crops, print_rows
-from services.train.fit import graph_from_checkpoint, load_checkpoint
+from services.train.checkpoint import graph_from_checkpoint, load_checkpoint
 from shared.camera import CROP_SIZE
 from shared.sources import read_id_list
 
+
+REPO = Path(__file__).resolve().parents[1]
 ZOOMS = (1.0, 1.009, 1.03, 1.05, 1.1, 1.15, 1.2)
 
 

@@ -21,7 +21,8 @@ from collections import Counter
 from pathlib import Path
 
 from services.train.config import Settings
-from services.train.data import in_split, iter_shard
+from services.train.data import iter_shard
+from services.train.labels import in_split
 from shared.shards import list_shards
 
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Property-based API test of the inference service (run by `make test` after pytest).
 #
-# Builds the fixture model (tests/fixtures/infer/make_model.py) in a temporary
+# Builds the fixture model (scripts/fixture_model.py) in a temporary
 # folder, starts `uvicorn services.infer.app:app` over it on a free loopback
 # port, and runs schemathesis from the committed openapi/infer.json with the
 # checks not_a_server_error, response_schema_conformance and
@@ -34,7 +34,7 @@ cleanup() {
 }
 trap cleanup EXIT
 
-PYTHONPATH=. "$PY" -m tests.fixtures.infer.make_model "$workdir/model" >/dev/null
+"$PY" -m scripts.fixture_model "$workdir/model" >/dev/null
 port=$("$PY" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
 INFER_MODEL_DIR="$workdir/model" "$PY" -m uvicorn services.infer.app:app --host 127.0.0.1 --port "$port" \
   --log-level warning >"$workdir/server.log" 2>&1 &

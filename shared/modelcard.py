@@ -11,17 +11,20 @@ Written by ``services/train`` (export), read by ``services/infer``. The graph:
 - T is the card's ``top_k``: min(50, K) for a classifier, 1 for the
   regressor (whose scores are 1.0 and class ids -1).
 
-``load_model_card`` reads the card and checks it against the graph; any
-mismatch raises ``ModelCardError`` naming the field. It needs only json,
-hashlib and onnxruntime (imported when called, so that importing ``shared``
-never requires it), never torch.
+``read_model_card`` reads the card and checks it against the files (its
+fields, the graph's sha256); ``check_graph_signature`` checks the graph's
+inputs and outputs, as an ONNX runtime reports them, against the card. Any
+mismatch raises ``ModelCardError`` naming the field. Both are pure: the
+services open the graph (``services.common.onnx_model``).
 """
 
 from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 from shared.camera import CROP_SIZE
 from shared.errors import ModelCardError
@@ -59,7 +62,7 @@ def _static(dim: object) -> int | None:
 
 
 def validate_card(card: dict, onnx_path: str | os.PathLike) -> None:
-    """Check a card against its ONNX graph; raises ModelCardError on the first mismatch."""
+    """Check a card's fields and the sha256 of its ONNX file; raises ModelCardError on the first mismatch."""
     onnx_path = Path(onnx_path)
     where = onnx_path.parent
     if not isinstance(card, dict):
@@ -90,25 +93,30 @@ def validate_card(card: dict, onnx_path: str | os.PathLike) -> None:
         raise _fail(where, "onnx", f"{onnx_path} does not exist")
     if sha256_file(onnx_path) != card["onnx_sha256"]:
         raise _fail(where, "onnx_sha256", f"does not match {onnx_path.name}")
-    _check_graph(card, onnx_path, top_k)
 
 
-def _check_graph(card: dict, onnx_path: Path, top_k: int) -> None:
-    import onnxruntime as ort
+class GraphPort(NamedTuple):
+    """One input or output of a graph, as an ONNX runtime reports it: its name, its type
+    (``tensor(float)``) and its shape (an int per fixed dimension, anything else for a symbolic one)."""
 
-    where = onnx_path.parent
-    try:
-        session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
-    except Exception as e:  # onnxruntime raises its own untyped errors for a bad graph
-        raise _fail(where, "onnx", f"onnxruntime cannot load the graph: {e}") from e
-    inputs = session.get_inputs()
+    name: str
+    type: str
+    shape: Sequence[object]
+
+
+def check_graph_signature(card: dict, inputs: Sequence[GraphPort], outputs: Sequence[GraphPort],
+                          model_dir: str | os.PathLike) -> None:
+    """Check a graph's inputs and outputs against the contract and the card's T (``top_k``).
+
+    Raises ModelCardError naming the first field that does not match.
+    """
+    where, top_k = Path(model_dir), card["top_k"]
     if len(inputs) != 1 or inputs[0].name != INPUT_NAME or inputs[0].type != "tensor(float)":
         raise _fail(where, "input", f"graph inputs {[(i.name, i.type) for i in inputs]}, "
                                     f"expected one float input {INPUT_NAME!r}")
     shape = [_static(d) for d in inputs[0].shape]
     if shape != INPUT_SHAPE:
-        raise _fail(where, "input.shape", f"graph has {inputs[0].shape}, expected {INPUT_SHAPE} (dynamic batch)")
-    outputs = session.get_outputs()
+        raise _fail(where, "input.shape", f"graph has {list(inputs[0].shape)}, expected {INPUT_SHAPE} (dynamic batch)")
     if [o.name for o in outputs] != OUTPUT_NAMES:
         raise _fail(where, "outputs", f"graph outputs {[o.name for o in outputs]}, expected {OUTPUT_NAMES}")
     want = {"scores": [None, top_k], "class_ids": [None, top_k],
@@ -120,15 +128,20 @@ def _check_graph(card: dict, onnx_path: Path, top_k: int) -> None:
         # A symbolic dimension (None) is accepted where the contract fixes one: the
         # legacy exporter sometimes leaves a fixed T symbolic.
         if len(got) != len(want[out.name]) or any(g is not None and g != w for g, w in zip(got, want[out.name])):
-            raise _fail(where, f"outputs.{out.name}", f"graph shape {out.shape}, expected {want[out.name]}")
+            raise _fail(where, f"outputs.{out.name}", f"graph shape {list(out.shape)}, expected {want[out.name]}")
 
 
-def load_model_card(model_dir: str | os.PathLike) -> dict:
-    """Read ``model_dir/model.json`` and check it against ``model_dir/model.onnx``.
+def graph_load_error(model_dir: str | os.PathLike, err: Exception) -> ModelCardError:
+    """The error of a graph that an ONNX runtime cannot load."""
+    return _fail(Path(model_dir), "onnx", f"onnxruntime cannot load the graph: {err}")
+
+
+def read_model_card(model_dir: str | os.PathLike) -> dict:
+    """Read ``model_dir/model.json`` and check it against ``model_dir/model.onnx``'s file.
 
     Returns the card. Raises ModelCardError when either file is missing or
-    unreadable, or when the card does not match the graph (input name and
-    shape, output names, types and shapes, T versus K, joints, sha256).
+    unreadable, or when the card does not hold together (fields, T versus K,
+    joints, sha256); the graph's signature is ``check_graph_signature``'s.
     """
     model_dir = Path(model_dir)
     path = model_dir / CARD_NAME

@@ -100,11 +100,11 @@ class ProblemCatalog:
     internal: str
     reason_member: bool = False
 
-    def body(self, slug: str, detail: str, instance: str | None, **fields: object) -> dict:
-        """The problem body of ``slug`` (fields first, then the core members)."""
+    def body(self, slug: str, detail: str, instance: str | None, fields: dict[str, object] | None = None) -> dict:
+        """The problem body of ``slug`` (the extension fields first, then the core members)."""
         status, title = self.reasons[slug]
         reserved = CORE_MEMBERS | ({"reason"} if self.reason_member else set())
-        body = {**{k: v for k, v in fields.items() if k not in reserved},
+        body = {**{k: v for k, v in (fields or {}).items() if k not in reserved},
                 "type": type_uri(slug), "title": title, "status": status, "detail": detail}
         if instance is not None:
             body["instance"] = instance
@@ -113,14 +113,14 @@ class ProblemCatalog:
         return body
 
     def response(self, request: Request, slug: str, detail: str, headers: dict[str, str] | None = None,
-                 **fields: object) -> ProblemResponse:
+                 fields: dict[str, object] | None = None) -> ProblemResponse:
         """The problem+json answer of ``slug`` to ``request``."""
-        body = self.body(slug, detail, request.url.path, **fields)
+        body = self.body(slug, detail, request.url.path, fields)
         return ProblemResponse(body, status_code=body["status"], headers=headers)
 
     def example(self, slug: str, detail: str, instance: str, **fields: object) -> dict:
         """An example body for the OpenAPI document, as the handlers would write it."""
-        return self.body(slug, detail, instance, **fields)
+        return self.body(slug, detail, instance, fields)
 
 
 def bare_response(request: Request, status: int, detail: str | None,
@@ -164,7 +164,7 @@ def install_problem_handlers(app: FastAPI, catalog: ProblemCatalog,
     def handler(mapper: Mapper) -> Callable:
         async def handle(request: Request, err: Exception) -> ProblemResponse:
             a = mapper(err)
-            return catalog.response(request, a.slug, a.detail, a.headers, **a.fields)
+            return catalog.response(request, a.slug, a.detail, a.headers, a.fields)
         return handle
 
     for cls, mapper in mappers:

@@ -6,6 +6,7 @@ COPY requirements/core.txt requirements/infer.txt requirements/
 RUN pip install --no-cache-dir -r requirements/infer.txt
 COPY shared/ shared/
 COPY services/__init__.py services/
+COPY services/common/ services/common/
 COPY services/infer/ services/infer/
 # The served graph and its card; not weights.pt (torch weights, for fine-tuning only).
 COPY models/default/model.onnx models/default/model.json models/default/

@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -21,7 +20,8 @@ import onnxruntime as ort
 from shared.camera import CROP_SIZE
 from shared.errors import InvalidInputError
 from shared.imaging import crop_points_to_image, decode_image, letterbox_image
-from shared.modelcard import INPUT_NAME, ONNX_NAME, OUTPUT_NAMES, load_model_card
+from services.common.onnx_model import open_session
+from shared.modelcard import INPUT_NAME, OUTPUT_NAMES
 from shared.render import draw_pose_3d, draw_skeleton, tile_images
 
 
@@ -59,13 +59,7 @@ def load_model(model_dir: str | os.PathLike, intra_op_threads: int = 0, inter_op
     Raises shared.errors.ModelCardError when the artifact is missing or does
     not match its card.
     """
-    model_dir = Path(model_dir)
-    card = load_model_card(model_dir)
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = intra_op_threads
-    options.inter_op_num_threads = inter_op_threads
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    session = ort.InferenceSession(str(model_dir / ONNX_NAME), options, providers=["CPUExecutionProvider"])
+    card, session = open_session(model_dir, intra_op_threads, inter_op_threads)
     model = PoseModel(session, card)
     # The first run allocates and plans; do it now rather than in the first request.
     model.predict(np.zeros((1, 3, CROP_SIZE, CROP_SIZE), np.float32))

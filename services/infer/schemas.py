@@ -60,7 +60,7 @@ class Status(BaseModel):
 
 
 # A real answer (k=2) of the test fixture model to its example_crop() as PNG
-# (tests/fixtures/infer/make_model.py); tests/services/infer/test_app.py reproduces it.
+# (scripts/fixture_model.py); tests/services/infer/test_app.py reproduces it.
 EXAMPLE_ESTIMATE: dict[str, Any] = {
     "model": {"id": "fixture-mean-colour", "version": "0.0.1", "num_classes": 20},
     "joints": list(JOINTS),

@@ -6,6 +6,7 @@ COPY requirements/core.txt requirements/synth.txt requirements/
 RUN pip install --no-cache-dir -r requirements/synth.txt
 COPY shared/ shared/
 COPY services/__init__.py services/
+COPY services/common/ services/common/
 COPY services/synth/ services/synth/
 COPY data/sample/ /data/sample/
 EXPOSE 8001

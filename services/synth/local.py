@@ -28,13 +28,14 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from services.common.cli import source_arg
 from shared.errors import PoseError
 from shared.matching import PoolIndex, build_index
 from shared.mocap import build_library
 from shared.render import contact_sheet, tile_images
 from shared.shards import (chunk_range, claim_output, code_version, decode_jpeg, iter_shard, shard_name,
                            write_manifest)
-from shared.sources import check_excluded, load_pool, parse_source_arg, read_id_list
+from shared.sources import check_excluded, load_pool, read_id_list
 from shared.synthesis import compose_image, sample_key, write_shard
 
 log = logging.getLogger("services.synth.local")
@@ -47,9 +48,9 @@ MOSAIC_SHEET_SAMPLES = 6
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m services.synth.local", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--mocap", type=parse_source_arg, nargs="+", required=True, metavar="FORMAT:PATH",
+    parser.add_argument("--mocap", type=source_arg, nargs="+", required=True, metavar="FORMAT:PATH",
                         help="MoCap sources: bvh:FILE_OR_FOLDER or h36m:NPZ_OR_FOLDER")
-    parser.add_argument("--images", type=parse_source_arg, nargs="+", required=True, metavar="FORMAT:PATH",
+    parser.add_argument("--images", type=source_arg, nargs="+", required=True, metavar="FORMAT:PATH",
                         help="2D sources: lsp:FOLDER, coco:JSON or mpii:JSON")
     parser.add_argument("--num-poses", type=int, required=True)
     parser.add_argument("--views-per-pose", type=int, default=180)

@@ -7,6 +7,7 @@ COPY requirements/core.txt requirements/train.txt requirements/
 RUN pip install --no-cache-dir --extra-index-url "$TORCH_INDEX_URL" -r requirements/train.txt
 COPY shared/ shared/
 COPY services/__init__.py services/
+COPY services/common/ services/common/
 COPY services/train/ services/train/
 ENTRYPOINT ["python", "-m", "services.train"]
 CMD ["--help"]

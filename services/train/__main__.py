@@ -21,9 +21,9 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from shared.errors import PoseError
-from shared.sources import parse_source_arg
+from services.common.cli import source_arg
 from services.train.config import Settings
+from shared.errors import PoseError
 
 
 def _add_settings_options(parser: argparse.ArgumentParser, only: tuple[str, ...] | None = None) -> None:
@@ -85,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_settings_options(p_exp, ("model_id",))
 
     p_lift = sub.add_parser("lift", help="real 2D-annotated photos -> training shards of a run's pose classes")
-    p_lift.add_argument("--images", type=parse_source_arg, nargs="+", required=True, metavar="FORMAT:PATH",
+    p_lift.add_argument("--images", type=source_arg, nargs="+", required=True, metavar="FORMAT:PATH",
                         help="image sources: lsp:DIR, coco:JSON, mpii:JSON")
     p_lift.add_argument("--classes", type=Path, required=True,
                         help="a run directory, its classes.npz, or a checkpoint such as models/default/weights.pt")
@@ -123,7 +123,8 @@ STOPPED_EXIT = 128 + signal.SIGTERM
 
 def _run(name: str, args: dict, command: str) -> int:
     if name == "fit":
-        from services.train.fit import fit, resume_settings
+        from services.train.checkpoint import resume_settings
+        from services.train.fit import fit
 
         resume = args.pop("resume")
         if resume:
@@ -161,14 +162,14 @@ def _run(name: str, args: dict, command: str) -> int:
         return 0
     if name == "average":
         from services.train.average import average_checkpoints
-        from services.train.fit import load_checkpoint, save_atomic
+        from services.train.checkpoint import load_checkpoint, save_atomic
 
         averaged = average_checkpoints([load_checkpoint(c) for c in args["checkpoints"]])
         args["out"].parent.mkdir(parents=True, exist_ok=True)
         save_atomic(averaged, args["out"])
         print(json.dumps({"out": str(args["out"]), "averaged": [str(c) for c in args["checkpoints"]]}))
         return 0
-    from services.train.evaluate import read_metrics
+    from services.train.evaluation import read_metrics
     from services.train.export import export_model
 
     metrics = read_metrics(args["metrics"]) if args.get("metrics") else None

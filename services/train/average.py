@@ -3,13 +3,13 @@
 Runs in one lineage (a run fine-tuned from another, the next from it, ...) end in points of one basin
 of the loss, and the mean of such points tends to lie lower in it than the points themselves (the end
 points of the cycles of a cyclical learning rate, averaged: stochastic weight averaging, Izmailov et
-al. 2018). The shipped model's ``extend`` rounds are such cycles: each starts from the last with a
+al. 2018). The shipped model's ``extend`` runs are such cycles: each starts from the last with a
 new warm-up and cosine, on the same pose classes.
 
 Only networks that are one network can be averaged: the same architecture, head, K, grown parts and
 tensors, and the same pose classes (the classifier's row k must mean class k in every run). The
 BatchNorm statistics are averaged like the weights (they are not re-estimated on the training
-images: that was no better on the held-out photos in session 30).
+images: that was no better on the held-out photos).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from shared.errors import InvalidInputError
-from services.train.fit import checkpoint_parts, weights_only
+from services.train.checkpoint import checkpoint_parts, weights_only
 
 #: The checkpoint fields that make two runs one network (with the tensors' names and shapes).
 SAME_NETWORK = ("arch", "head", "num_classes")
@@ -33,7 +33,7 @@ def average_checkpoints(ckpts: Sequence[dict]) -> dict:
     is the element-wise mean over the runs, computed in float64 and stored in its own dtype; integer
     tensors (the BatchNorm batch counts, which nothing reads at test time) are the first run's.
     Every other field (settings, classes, mean pose, commands, step, history) is the first run's,
-    without its resume state (it cannot be resumed, as ``fit.weights_only``), plus ``averaged_with``:
+    without its resume state (it cannot be resumed, as ``checkpoint.weights_only``), plus ``averaged_with``:
     for each other run, its ``step``, ``commands`` and ``init_from``.
     Raises InvalidInputError for fewer than two checkpoints, or ones that are not one network
     (SAME_NETWORK fields, grown parts, tensor names and shapes, pose classes).

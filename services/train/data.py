@@ -27,25 +27,8 @@ Choices where the paper is silent (written down here, as DESIGN.md asks):
 - **Bad data** never stops a run: an unreadable shard, a sample with a
   missing part, an undecodable JPEG or a label of the wrong shape is skipped
   and counted (``ShardStream.error_counts``), across worker processes.
-- **Augmentation** (training only), drawn per sample from (seed, epoch,
-  sample id) so it does not depend on the worker layout: a horizontal flip
-  that mirrors the image, the 2D pose (u -> width - 1 - u, as
-  ``shared.sources`` mirrors pool images) and the 3D pose (x -> -x in the
-  camera frame) and swaps left and right (``skeleton.mirror_pose_3d``); then the
-  class is re-assigned from the flipped 3D pose. Then a camera roll
-  (``camera.roll_view``: the image turns, the box is re-normalised, the 3D
-  pose turns about the optical axis, and the class is re-assigned; the image
-  border is reflected): with probability ``roll_prob`` uniform over the full
-  circle, else a tilt uniform in +-``tilt_deg``. The paper's views have no
-  roll; real photos do (tilted cameras, people upside down in flips and
-  falls). Then a mild zoom about the image centre and, when ``shift_jitter``
-  is set, a shift of the content by up to that share of the side along each
-  axis (the person is rarely centred in a user's crop; 2D labels follow; the
-  3D pose, being torso-centred and in mm, does not change), and a per-channel
-  colour gain. Last, when ``erase_prob`` is set, with that probability a
-  random rectangle of the image (``ERASE_AREA`` of its area, aspect ratio
-  within ``ERASE_ASPECT``) is filled with uniform noise, the labels kept: an
-  occluder over part of the person (random erasing, Zhong et al. 2017).
+- **Augmentation** (training only): ``services.train.augment``; then the
+  class is re-assigned from the augmented 3D pose.
 - **Soft targets** (``soft_label_px`` > 0) for lifted real photos
   (``services.train.lift``; a label with a ``lifted`` entry): after
   augmentation, the target is a distribution over the classes,
@@ -58,58 +41,31 @@ Choices where the paper is silent (written down here, as DESIGN.md asks):
 
 from __future__ import annotations
 
-import hashlib
 import os
 import signal
 import zlib
 from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
 from itertools import chain
-from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from shared.camera import CROP_SIZE, apply_affine, roll_view, zoom_affine
+from services.train.augment import NO_AUGMENT, Augment, augment_sample
+from services.train.labels import in_split, parse_label, sample_id
+
+from shared.camera import CROP_SIZE
 from shared.clustering import PoseClasses, assign_nearest, flatten_poses, soft_class_targets
 from shared.errors import DataSourceError, InvalidInputError
 from shared.shards import decode_jpeg, iter_shard, list_shards
-from shared.skeleton import NUM_JOINTS, mirror_pose_3d
-from shared.sources import mirror_pose, mirror_visible
 
 ERROR_KINDS = ("bad_shard", "bad_sample", "bad_image", "bad_label")
 _MAX_SLOTS = 256  # (rank-local) DataLoader workers that can report errors
 SPLITS = ("train", "val", "all")
 #: Shards a shuffling stream reads at once, mixed sample by sample (``interleave``).
 INTERLEAVE_SHARDS = 16
-
-
-@dataclass(frozen=True)
-class Augment:
-    """Label-preserving augmentation strengths (0 disables each)."""
-
-    flip_prob: float = 0.5
-    colour_jitter: float = 0.2
-    scale_jitter: float = 0.1
-    roll_prob: float = 0.0
-    tilt_deg: float = 0.0
-    shift_jitter: float = 0.0
-    erase_prob: float = 0.0
-
-
-NO_AUGMENT = Augment(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-#: Random erasing: the rectangle's share of the image area, and its width / height, drawn log-uniform.
-ERASE_AREA = (0.02, 0.2)
-ERASE_ASPECT = (0.3, 1 / 0.3)
-
-
-def draw_rolls(aug: Augment, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
-    """Roll angles in degrees: uniform in +-180 with probability roll_prob, else uniform in +-tilt_deg."""
-    rolled = rng.random(n) < aug.roll_prob
-    return np.where(rolled, rng.uniform(-180.0, 180.0, n), rng.uniform(-aug.tilt_deg, aug.tilt_deg, n))
 
 
 def resolve_shards(paths: Sequence[str | os.PathLike]) -> list[Path]:
@@ -136,180 +92,6 @@ def resolve_shards(paths: Sequence[str | os.PathLike]) -> list[Path]:
             raise DataSourceError(str(path), "shard directory holds no *.tar shard")
         found.extend(shards)
     return found
-
-
-def sample_id(shard: Path, key: str) -> str:
-    """Stable id of a shard sample: ``{folder name}/{shard stem}/{key}``.
-
-    The folder keeps apart the samples of two folders with a shard of the same
-    name (``lifted/shard-00000.tar`` and ``shards/shard-00000.tar``).
-    """
-    return f"{shard.parent.name}/{shard.stem}/{key}"
-
-
-def split_fraction(label: dict, key: str) -> float:
-    """A number in [0, 1) fixed by the sample's MoCap pose (or its key when absent)."""
-    mocap = label.get("mocap") if isinstance(label, dict) else None
-    token = f"{mocap.get('id')}#{mocap.get('frame')}" if isinstance(mocap, dict) else f"key:{key}"
-    digest = hashlib.blake2b(token.encode(), digest_size=8).digest()
-    return int.from_bytes(digest, "big") / 2.0 ** 64
-
-
-def in_split(label: dict, key: str, split: str, val_fraction: float) -> bool:
-    """Whether a sample belongs to ``split`` ("train", "val" or "all")."""
-    if split == "all":
-        return True
-    is_val = split_fraction(label, key) < val_fraction
-    return is_val if split == "val" else not is_val
-
-
-def parse_label(label: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The arrays of a shard label.
-
-    Returns (pose_2d (14, 2) float32 px in the 220 box, pose_3d (14, 3)
-    float32 mm camera frame torso-centred, visible (14,) bool). Raises
-    InvalidInputError naming the bad field.
-    """
-    try:
-        pose_2d = np.asarray(label["pose_2d"], np.float32)
-        pose_3d = np.asarray(label["pose_3d"], np.float32)
-        visible = np.asarray(label["visibility"]).astype(bool)
-    except (KeyError, TypeError, ValueError) as e:
-        raise InvalidInputError(f"label lacks or has a malformed field: {e}") from e
-    for name, arr, shape in (("pose_2d", pose_2d, (NUM_JOINTS, 2)), ("pose_3d", pose_3d, (NUM_JOINTS, 3)),
-                             ("visibility", visible, (NUM_JOINTS,))):
-        if arr.shape != shape:
-            raise InvalidInputError(f"label {name}: expected shape {shape}, got {arr.shape}")
-    if not (np.all(np.isfinite(pose_2d)) and np.all(np.isfinite(pose_3d))):
-        raise InvalidInputError("label pose contains NaN or inf")
-    return pose_2d, pose_3d, visible
-
-
-@dataclass
-class LabelSet:
-    """The labels of one split, read without decoding images.
-
-    ids: N sample ids; poses_2d (N, 14, 2) px; poses_3d (N, 14, 3) mm;
-    visible (N, 14) bool.
-    """
-
-    ids: list[str]
-    poses_2d: np.ndarray
-    poses_3d: np.ndarray
-    visible: np.ndarray
-
-
-def read_labels(shards: Sequence[Path], split: str = "train", val_fraction: float = 0.0,
-                errors: dict[str, int] | None = None) -> LabelSet:
-    """Read the labels of a split (for k-means and the mean-pose baseline).
-
-    Bad shards and samples are skipped and counted into ``errors``.
-    """
-    counter: Counter = Counter()
-    ids, p2, p3, vis = [], [], [], []
-    for shard in shards:
-        for key, _, label in iter_shard(shard, counter):
-            if not in_split(label, key, split, val_fraction):
-                continue
-            try:
-                a, b, c = parse_label(label)
-            except InvalidInputError:
-                counter["bad_label"] += 1
-                continue
-            ids.append(sample_id(shard, key))
-            p2.append(a)
-            p3.append(b)
-            vis.append(c)
-    if errors is not None:
-        for k, v in counter.items():
-            errors[k] = errors.get(k, 0) + v
-    n = len(ids)
-    return LabelSet(ids, np.array(p2, np.float32).reshape(n, NUM_JOINTS, 2),
-                    np.array(p3, np.float32).reshape(n, NUM_JOINTS, 3),
-                    np.array(vis, bool).reshape(n, NUM_JOINTS))
-
-
-def mirror_sample(image: np.ndarray, pose_2d: np.ndarray, pose_3d: np.ndarray, visible: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The left/right mirror of a sample.
-
-    image: (H, W, 3); pose_2d: (14, 2) px in that image (u -> W - 1 - u, as
-    ``sources.mirror_pose``); pose_3d: (14, 3) mm camera frame (x -> -x);
-    visible: (14,). Joint labels swap sides (a mirrored right wrist is a left
-    wrist). Mirroring twice gives the sample back.
-    """
-    return (np.ascontiguousarray(image[:, ::-1]), mirror_pose(pose_2d, image.shape[1]), mirror_pose_3d(pose_3d),
-            mirror_visible(visible))
-
-
-def roll_sample(image: np.ndarray, pose_2d: np.ndarray, pose_3d: np.ndarray, roll_deg: float
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Roll the camera of a (H, W, 3) sample by ``roll_deg`` (``camera.roll_view``).
-
-    pose_2d (14, 2) px and pose_3d (14, 3) mm follow; the border is reflected.
-    """
-    pose_2d, pose_3d, affine = roll_view(pose_2d, pose_3d, roll_deg, size=image.shape[0])
-    out = cv2.warpAffine(image, affine, image.shape[1::-1], flags=cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REFLECT_101)
-    return out, pose_2d.astype(np.float32), pose_3d.astype(np.float32)
-
-
-def zoom_sample(image: np.ndarray, pose_2d: np.ndarray, scale: float, shift: tuple[float, float] = (0.0, 0.0)
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """Zoom an (H, W, 3) image by ``scale`` about its centre, then move its content by ``shift`` (dx, dy) px;
-    (14, 2) px follows. The border is black."""
-    h, w = image.shape[:2]
-    affine = zoom_affine(w, h, scale, *shift)
-    out = cv2.warpAffine(image, affine, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                         borderValue=0)
-    return out, apply_affine(pose_2d, affine).astype(np.float32)
-
-
-def jitter_colour(image: np.ndarray, gains: np.ndarray) -> np.ndarray:
-    """Multiply each channel of an (H, W, 3) uint8 image by ``gains`` (3,), saturating."""
-    return np.clip(image.astype(np.float32) * gains.astype(np.float32), 0, 255).astype(np.uint8)
-
-
-def erase_rectangle(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """A copy of an (H, W, 3) uint8 image with one random rectangle filled with uniform noise 0..255.
-
-    The rectangle covers ``ERASE_AREA`` of the image (uniform) with a width /
-    height ratio in ``ERASE_ASPECT`` (log-uniform), clipped to the image, at a
-    uniform position where it fits.
-    """
-    h, w = image.shape[:2]
-    area = rng.uniform(*ERASE_AREA) * h * w
-    aspect = np.exp(rng.uniform(*np.log(ERASE_ASPECT)))
-    eh = int(np.clip(round(np.sqrt(area / aspect)), 1, h))
-    ew = int(np.clip(round(np.sqrt(area * aspect)), 1, w))
-    top, left = int(rng.integers(0, h - eh + 1)), int(rng.integers(0, w - ew + 1))
-    out = image.copy()
-    out[top:top + eh, left:left + ew] = rng.integers(0, 256, (eh, ew, image.shape[2]), dtype=np.uint8)
-    return out
-
-
-def augment_sample(image: np.ndarray, pose_2d: np.ndarray, pose_3d: np.ndarray, visible: np.ndarray,
-                   aug: Augment, rng: np.random.Generator
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
-    """Draw one augmentation; returns (image, pose_2d, pose_3d, visible, flipped)."""
-    flipped = bool(rng.random() < aug.flip_prob)
-    if flipped:
-        image, pose_2d, pose_3d, visible = mirror_sample(image, pose_2d, pose_3d, visible)
-    if aug.roll_prob > 0 or aug.tilt_deg > 0:
-        roll = float(draw_rolls(aug, rng))
-        if roll != 0.0:
-            image, pose_2d, pose_3d = roll_sample(image, pose_2d, pose_3d, roll)
-    if aug.scale_jitter > 0 or aug.shift_jitter > 0:
-        # Each draw only when asked for: runs without a shift keep their random streams.
-        scale = float(rng.uniform(1 - aug.scale_jitter, 1 + aug.scale_jitter)) if aug.scale_jitter > 0 else 1.0
-        dx, dy = (rng.uniform(-aug.shift_jitter, aug.shift_jitter, 2) * image.shape[1::-1]
-                  if aug.shift_jitter > 0 else (0.0, 0.0))
-        image, pose_2d = zoom_sample(image, pose_2d, scale, (float(dx), float(dy)))
-    if aug.colour_jitter > 0:
-        image = jitter_colour(image, rng.uniform(1 - aug.colour_jitter, 1 + aug.colour_jitter, 3))
-    if aug.erase_prob > 0 and rng.random() < aug.erase_prob:  # drawn last: runs without it keep their streams
-        image = erase_rectangle(image, rng)
-    return image, pose_2d, pose_3d, visible, flipped
 
 
 def interleave(streams: Iterable[tuple[float, Iterator]], rng: np.random.Generator, cycle: int) -> Iterator:

@@ -10,7 +10,7 @@ and that the card validates against the graph (``shared.modelcard``), so a
 bad artifact never leaves this function.
 
 The ONNX graph has the batch norms folded into the convolutions, so training
-cannot continue from it; ``weights.pt`` (``fit.weights_only``: float32
+cannot continue from it; ``weights.pt`` (``checkpoint.weights_only``: float32
 weights, classes and mean pose, no optimiser state) is the start for
 ``fit --init-from``.
 """
@@ -26,11 +26,11 @@ import torch
 
 from shared.camera import CROP_SIZE
 from shared.errors import ModelCardError
-from shared.modelcard import (CARD_NAME, INPUT_NAME, MAX_TOP_K, ONNX_NAME, OUTPUT_NAMES, WEIGHTS_NAME,
-                              load_model_card)
+from shared.modelcard import CARD_NAME, INPUT_NAME, MAX_TOP_K, ONNX_NAME, OUTPUT_NAMES, WEIGHTS_NAME
 from shared.shards import write_json_atomic
+from services.common.onnx_model import load_model_card
 from services.train.card import build_card
-from services.train.fit import graph_from_checkpoint, load_checkpoint, save_atomic, weights_only
+from services.train.checkpoint import graph_from_checkpoint, load_checkpoint, save_atomic, weights_only
 
 OPSET = 17
 PARITY_ATOL = 1e-4

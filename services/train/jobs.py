@@ -22,7 +22,8 @@ def _command(name: str, options: dict) -> str:
 
 def fit_job(resume: bool = False, **options) -> dict:
     """Train or resume a run; ``options`` are Settings fields (``run_dir``, ``shards``, ...)."""
-    from services.train.fit import fit, resume_settings
+    from services.train.checkpoint import resume_settings
+    from services.train.fit import fit
 
     if resume:
         settings = resume_settings(options.pop("run_dir", Settings().run_dir), options)
@@ -32,7 +33,7 @@ def fit_job(resume: bool = False, **options) -> dict:
 
 
 def eval_job(**options) -> dict:
-    """Evaluate; ``options`` are those of ``evaluate.run_eval`` (paths as strings allowed)."""
+    """Evaluate; ``options`` are those of ``services.train.evaluate.run_eval`` (paths as strings allowed)."""
     from services.train.evaluate import run_eval
 
     paths = ("model_dir", "checkpoint", "lsp", "include_ids", "exclude_ids", "out")

@@ -5,7 +5,7 @@
 
 Each annotated person of the image sources (LSP, COCO, MPII formats; not
 mirrored, since training flips) is cut out with the DESIGN normalisation box
-of its annotation, the crop evaluation uses (``evaluate.crop_pool_entry``),
+of its annotation, the crop evaluation uses (``shared.crops.crop_pool_entry``),
 and labelled with the pose class whose mean 2D pose fits the annotation best
 (``clustering.assign_classes_2d``): the sample's 3D pose is that class's mean
 3D pose, its 2D pose the annotation. The joints the annotation marks
@@ -50,11 +50,12 @@ from shared.shards import (chunk_range, claim_output, code_version, encode_jpeg,
                            sha256_file, shard_name, ShardWriter, write_manifest)
 from shared.metrics import side_swap_gain
 from shared.skeleton import EVAL_JOINTS, SIDE_GROUPS, swap_sides
+from shared.crops import crop_pool_entries, crop_pool_entry
 from shared.sources import Pool, check_excluded, load_pool, read_id_list
 from shared.synthesis import sample_key
 from services.train.classes import load_classes
-from services.train.evaluate import OnnxPredictor, Predictor, crop_pool_entries, crop_pool_entry
-from services.train.fit import classes_from_checkpoint, load_checkpoint
+from services.train.predictors import OnnxPredictor, Predictor
+from services.train.checkpoint import classes_from_checkpoint, load_checkpoint
 
 MIN_VISIBLE = 2  # the normalisation box needs two joints
 

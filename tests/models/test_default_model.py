@@ -3,10 +3,11 @@
 import json
 
 from services.train.export import check_parity
-from services.train.fit import RESUME_STATE, graph_from_checkpoint, load_checkpoint
-from services.train.models import zoomed_size
+from services.train.checkpoint import RESUME_STATE, graph_from_checkpoint, load_checkpoint
+from services.train.graph import zoomed_size
 from shared.camera import CROP_SIZE
-from shared.modelcard import ONNX_NAME, WEIGHTS_NAME, load_model_card
+from services.common.onnx_model import load_model_card
+from shared.modelcard import ONNX_NAME, WEIGHTS_NAME
 from shared.sources import read_id_list
 from tests.support import REPO
 

@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 
 from shared import mocap
+from shared.bvh import BVH_TO_WORLD, forward_kinematics, is_tpose, joint_rotations, read_bvh
+from shared.distinct import align_poses, select_distinct_poses
 from shared.errors import DataSourceError, InvalidInputError, ShapeError, UnknownJointError
 from shared.skeleton import JOINT_INDEX, torso_centre
 from tests.support import FIXTURES
@@ -32,10 +34,10 @@ def max_joint_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 # --- BVH parsing and forward kinematics ---------------------------------------------
 
 def test_forward_kinematics_of_two_bones_matches_hand_computation():
-    bvh = mocap.read_bvh(FIX / "two_bone_zxy.bvh")
+    bvh = read_bvh(FIX / "two_bone_zxy.bvh")
     assert bvh.skeleton.names == ["Base", "Elbow", "Elbow/end"]
     assert bvh.motion.shape == (2, 9) and bvh.frame_time_s == 0.5
-    positions, rotations = mocap.forward_kinematics(bvh)
+    positions, rotations = forward_kinematics(bvh)
     # Frame 0: root at (1,2,3), Rz(90) takes x to y, so Elbow = (1,2,3) + (0,10,0);
     # the elbow's Rx(90) takes its (0,5,0) End Site to (0,0,5), which Rz(90) keeps.
     # Frame 1: root Rz(90) @ Rx(90) (order ZXY) maps x->y, y->z: Elbow = (0,10,0),
@@ -54,9 +56,9 @@ def test_same_motion_in_another_channel_order_gives_same_positions():
     # Xposition Yrotation Yposition Zrotation) and writes frame 1's root rotation
     # as Rx(90) @ Ry(90), which equals Rz(90) @ Rx(90). Its elbow has OFFSET
     # (4,0,0) plus an Xposition channel of 6: the same (10,0,0) translation.
-    a, _ = mocap.forward_kinematics(mocap.read_bvh(FIX / "two_bone_zxy.bvh"))
-    b_bvh = mocap.read_bvh(FIX / "two_bone_interleaved.bvh")
-    b, _ = mocap.forward_kinematics(b_bvh)
+    a, _ = forward_kinematics(read_bvh(FIX / "two_bone_zxy.bvh"))
+    b_bvh = read_bvh(FIX / "two_bone_interleaved.bvh")
+    b, _ = forward_kinematics(b_bvh)
     assert b_bvh.skeleton.names[0] == "pelvis_root"
     np.testing.assert_allclose(b, a, atol=1e-9)
     np.testing.assert_allclose(b[1, 2], [0, 10, 5], atol=1e-9)
@@ -66,24 +68,24 @@ def test_joint_rotations_compose_in_listed_order():
     # Listed "Zrotation Xrotation Yrotation": R = Rz @ Rx @ Ry (intrinsic).
     rz90 = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]], dtype=float)
     rx90 = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], dtype=float)
-    r = mocap.joint_rotations(("Zrotation", "Xrotation", "Yrotation"), np.array([[90.0, 90.0, 0.0]]))
+    r = joint_rotations(("Zrotation", "Xrotation", "Yrotation"), np.array([[90.0, 90.0, 0.0]]))
     np.testing.assert_allclose(r[0], rz90 @ rx90, atol=1e-12)
-    r = mocap.joint_rotations(("Xrotation", "Zrotation"), np.array([[90.0, 90.0]]))
+    r = joint_rotations(("Xrotation", "Zrotation"), np.array([[90.0, 90.0]]))
     np.testing.assert_allclose(r[0], rx90 @ rz90, atol=1e-12)
-    assert mocap.joint_rotations(("Xposition",), np.zeros((1, 1))) is None
+    assert joint_rotations(("Xposition",), np.zeros((1, 1))) is None
 
 
 def test_forward_kinematics_computes_only_the_requested_chain():
-    bvh = mocap.read_bvh(FIX / "cmu_minimal.bvh")
+    bvh = read_bvh(FIX / "cmu_minimal.bvh")
     wrist = bvh.skeleton.index("LeftWrist")
-    positions, _ = mocap.forward_kinematics(bvh, [wrist])
-    full, _ = mocap.forward_kinematics(bvh)
+    positions, _ = forward_kinematics(bvh, [wrist])
+    full, _ = forward_kinematics(bvh)
     np.testing.assert_array_equal(positions[:, wrist], full[:, wrist])
     assert np.isnan(positions[:, bvh.skeleton.index("RightAnkle")]).all()
 
 
 def test_bvh_to_world_is_a_proper_rotation_taking_y_up_to_z_up():
-    r = mocap.BVH_TO_WORLD
+    r = BVH_TO_WORLD
     np.testing.assert_allclose(r @ r.T, np.eye(3))
     assert np.linalg.det(r) == pytest.approx(1.0)
     np.testing.assert_array_equal(r @ [1, 2, 3], [1, -3, 2])
@@ -111,7 +113,7 @@ def test_load_bvh_keeps_tpose_when_asked_and_honours_mm_per_unit():
                           sequence_id="x/y")
     np.testing.assert_array_equal(clip.frames, [0, 1, 2])
     assert clip.id == "x/y"
-    np.testing.assert_array_equal(mocap.is_tpose(clip.poses), [True, False, False])
+    np.testing.assert_array_equal(is_tpose(clip.poses), [True, False, False])
     np.testing.assert_allclose(clip.poses[1, J["r_ankle"]], [90, -300, 50], atol=1e-9)
     with pytest.raises(InvalidInputError):
         mocap.load_bvh(FIX / "cmu_minimal.bvh", mm_per_unit=0.0)
@@ -139,7 +141,7 @@ def test_malformed_bvh_raises_data_source_error(tmp_path, edit, reason):
     path = tmp_path / "bad.bvh"
     path.write_text(edit((FIX / "two_bone_zxy.bvh").read_text()))
     with pytest.raises(DataSourceError, match=reason):
-        mocap.read_bvh(path)
+        read_bvh(path)
 
 
 def test_missing_paths_raise_data_source_error(tmp_path):
@@ -164,7 +166,7 @@ def test_missing_paths_raise_data_source_error(tmp_path):
 ])
 def test_real_rigs_load_with_constant_human_sized_bones(shared_data, rel, root, rig):
     path = shared_data / "cmu" / rel
-    assert mocap.read_bvh(path).skeleton.names[0] == root
+    assert read_bvh(path).skeleton.names[0] == root
     clip = mocap.load_bvh(path)
     assert clip.rig == rig and np.isfinite(clip.poses).all()
     for a, b, lo, hi in [("l_hip", "l_knee", 350, 550), ("r_hip", "r_knee", 350, 550),
@@ -182,11 +184,11 @@ def test_real_rigs_load_with_constant_human_sized_bones(shared_data, rel, root, 
 
 def test_iclone_added_tpose_is_dropped_and_real_first_frames_kept(shared_data):
     path = shared_data / "cmu" / "iclone" / "007" / "007_03.bvh"
-    raw = mocap.read_bvh(path)
+    raw = read_bvh(path)
     clip = mocap.load_bvh(path)
     assert clip.frames[0] == 1 and len(clip.frames) == raw.motion.shape[0] - 1
     kept_all = mocap.load_bvh(path, drop_added_tpose=False)
-    assert mocap.is_tpose(kept_all.poses[:1])[0]
+    assert is_tpose(kept_all.poses[:1])[0]
     np.testing.assert_array_equal(kept_all.poses[1:], clip.poses)
     # This clip's frame 0 is already motion (continuous with frame 1), not a T-pose.
     other = mocap.load_bvh(shared_data / "cmu" / "iclone" / "001" / "001_01.bvh")
@@ -196,9 +198,9 @@ def test_iclone_added_tpose_is_dropped_and_real_first_frames_kept(shared_data):
 def test_cc_base_head_top_is_12_cm_along_the_head_axis(shared_data):
     path = shared_data / "cmu" / "iclone" / "007" / "007_03.bvh"
     clip = mocap.load_bvh(path, drop_added_tpose=False)
-    bvh = mocap.read_bvh(path)
-    positions, _ = mocap.forward_kinematics(bvh, [bvh.skeleton.index("CC_Base_Head")])
-    head = positions[:, bvh.skeleton.index("CC_Base_Head")] * 10.0 @ mocap.BVH_TO_WORLD.T
+    bvh = read_bvh(path)
+    positions, _ = forward_kinematics(bvh, [bvh.skeleton.index("CC_Base_Head")])
+    head = positions[:, bvh.skeleton.index("CC_Base_Head")] * 10.0 @ BVH_TO_WORLD.T
     np.testing.assert_allclose(np.linalg.norm(clip.poses[:, J["head_top"]] - head, axis=-1), 120.0, atol=1e-6)
     # In the upright calibration T-pose the head axis is vertical: straight up.
     np.testing.assert_allclose(clip.poses[0, J["head_top"]] - head[0], [0, 0, 120], atol=2.0)
@@ -241,7 +243,7 @@ def test_load_h36m_rejects_wrong_shapes(tmp_path):
 def test_align_poses_centres_torso_and_turns_hips_onto_x():
     rng = np.random.default_rng(0)
     poses = rng.normal(0, 300, (5, 14, 3))
-    aligned = mocap.align_poses(poses)
+    aligned = align_poses(poses)
     np.testing.assert_allclose(torso_centre(aligned), 0, atol=1e-9)
     hips = aligned[:, J["l_hip"]] - aligned[:, J["r_hip"]]
     np.testing.assert_allclose(hips[:, 1], 0, atol=1e-9)
@@ -249,10 +251,10 @@ def test_align_poses_centres_torso_and_turns_hips_onto_x():
     # Turning about z and shifting changes nothing; the vertical is untouched.
     a = 1.2
     rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
-    np.testing.assert_allclose(mocap.align_poses(poses @ rz.T + [100, -50, 7]), aligned, atol=1e-9)
+    np.testing.assert_allclose(align_poses(poses @ rz.T + [100, -50, 7]), aligned, atol=1e-9)
     np.testing.assert_allclose(aligned[..., 2], poses[..., 2] - torso_centre(poses)[:, 2:], atol=1e-9)
     with pytest.raises(ShapeError):
-        mocap.align_poses(poses[:, :13])
+        align_poses(poses[:, :13])
 
 
 def test_select_distinct_poses_known_answer():
@@ -262,20 +264,20 @@ def test_select_distinct_poses_known_answer():
     poses[3, 5] = [0, 51, 0]  # one joint 51 mm off: kept
     poses[4, 9] = [30, 30, 30]  # one joint 51.96 mm off (each axis only 30): kept
     poses[5, 5] = [0, 91, 0]  # 91 mm from pose 0 but 40 mm from pose 3: dropped
-    np.testing.assert_array_equal(mocap.select_distinct_poses(poses), [0, 3, 4])
+    np.testing.assert_array_equal(select_distinct_poses(poses), [0, 3, 4])
     # At 6 cm, poses 1-4 fall within pose 0, and pose 5 (91 mm) stands alone.
-    np.testing.assert_array_equal(mocap.select_distinct_poses(poses, min_distance_mm=60), [0, 5])
+    np.testing.assert_array_equal(select_distinct_poses(poses, min_distance_mm=60), [0, 5])
 
 
 def test_select_distinct_poses_rejects_nan_and_bad_arguments():
     poses = np.zeros((3, 14, 3))
     poses[1, 4, 2] = np.nan
     with pytest.raises(InvalidInputError, match="NaN"):
-        mocap.select_distinct_poses(poses)
+        select_distinct_poses(poses)
     with pytest.raises(InvalidInputError):
-        mocap.select_distinct_poses(np.zeros((3, 14, 3)), min_distance_mm=0)
+        select_distinct_poses(np.zeros((3, 14, 3)), min_distance_mm=0)
     with pytest.raises(ShapeError):
-        mocap.select_distinct_poses(np.zeros((3, 14, 2)))
+        select_distinct_poses(np.zeros((3, 14, 2)))
 
 
 @pytest.fixture(scope="module")
@@ -284,12 +286,12 @@ def real_subset(shared_data) -> np.ndarray:
     h36m = [c.poses for c in mocap.load_h36m(shared_data / "h36m" / "S1.npz")[:8]]
     walks = [mocap.load_bvh(shared_data / "cmu" / "walk" / f).poses for f in ("02_01.bvh", "35_03.bvh")]
     poses = np.concatenate(h36m + walks)
-    return mocap.align_poses(poses[:: -(-len(poses) // 2500)]).astype(np.float32)
+    return align_poses(poses[:: -(-len(poses) // 2500)]).astype(np.float32)
 
 
 def test_selection_on_real_poses_equals_naive_greedy_and_obeys_5cm_rule(real_subset):
     poses = real_subset.astype(np.float64)
-    kept = mocap.select_distinct_poses(real_subset, block_size=256)
+    kept = select_distinct_poses(real_subset, block_size=256)
     # Reference: the greedy rule written out naively.
     ref: list[int] = []
     for i in range(len(poses)):
@@ -325,7 +327,7 @@ def test_build_library_from_real_sources(shared_data):
     for i in np.linspace(0, len(lib) - 1, 25).astype(int):
         clip = clips[lib.ids[i]]
         src = clip.poses[np.flatnonzero(clip.frames == lib.frames[i])]
-        np.testing.assert_allclose(lib.poses[i], mocap.align_poses(src)[0], atol=1e-3)
+        np.testing.assert_allclose(lib.poses[i], align_poses(src)[0], atol=1e-3)
 
 
 def test_build_library_drops_and_counts_nonfinite_poses(tmp_path):

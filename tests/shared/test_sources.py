@@ -12,11 +12,10 @@ import scipy.io
 
 from shared.errors import DataSourceError, EmptyPoolError, InvalidInputError, ShapeError
 from shared.skeleton import FLIP_PERM, JOINT_INDEX, JOINTS, NUM_JOINTS
-from shared.sources import (
-    annotation_faults, coco_to_lsp, find_crossed_torsos, load_pool, mirror_pose, mirror_visible,
-    pool_image, read_coco_annotations, read_lsp_annotations, read_lsp_joints, read_mpii_annotations,
-    split_ids, subset_pool,
-)
+from shared.annotation_faults import annotation_faults, find_crossed_torsos
+from shared.annotations import (coco_to_lsp, read_coco_annotations, read_lsp_annotations, read_lsp_joints,
+                                read_mpii_annotations)
+from shared.sources import load_pool, mirror_pose, mirror_visible, pool_image, split_ids, subset_pool
 from tests.support import FIXTURES
 
 FIX = FIXTURES / "sources"

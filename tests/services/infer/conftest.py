@@ -7,7 +7,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.fixtures.infer.make_model import build_model_dir
+from scripts.fixture_model import build_model_dir
 from tests.services.infer.support import MAX_PIXELS, MAX_UPLOAD_BYTES
 from tests.support import uvicorn_server
 

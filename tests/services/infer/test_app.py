@@ -1,6 +1,6 @@
 """The DESIGN contract of POST /estimate (and the other routes) over real HTTP.
 
-The server runs the fixture model (tests/fixtures/infer/make_model.py), whose
+The server runs the fixture model (scripts/fixture_model.py), whose
 answer can be computed by hand: class scores are a softmax of a linear map of
 the crop's mean normalised RGB colour, and each class's 2D pose is a known
 array in the 220 frame.
@@ -19,7 +19,7 @@ import pytest
 
 from services.infer.schemas import EXAMPLE_ESTIMATE, EstimateResponse
 from shared.skeleton import JOINTS
-from tests.fixtures.infer.make_model import MEAN, STD, example_crop, make_params
+from scripts.fixture_model import MEAN, STD, example_crop, make_params
 from tests.services.infer.support import encode, upload, uniform
 
 PARAMS = make_params()

@@ -10,7 +10,7 @@ from collections.abc import Callable, Iterator
 import httpx
 import pytest
 
-from tests.fixtures.infer.make_model import example_crop
+from scripts.fixture_model import example_crop
 from tests.services.infer.support import MAX_UPLOAD_BYTES, assert_problem, encode, upload, uniform
 
 GOOD = encode(example_crop())

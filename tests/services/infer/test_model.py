@@ -10,7 +10,7 @@ import pytest
 
 from services.infer.model import estimate_image, estimate_upload, load_model, render_estimate
 from shared.errors import ImageDecodeError, InvalidInputError
-from tests.fixtures.infer.make_model import example_crop, make_params
+from scripts.fixture_model import example_crop, make_params
 from tests.services.infer.support import encode
 
 PARAMS = make_params()

@@ -70,7 +70,7 @@ def test_sigterm_to_the_process_group_checkpoints_the_step_and_the_run_resumes(t
     import time
 
     from services.train.__main__ import STOPPED_EXIT
-    from services.train.fit import load_checkpoint
+    from services.train.checkpoint import load_checkpoint
 
     run = tmp_path / "run"
     fast = [a if a != "0" else "1" for a in FAST]  # one data worker: the group's signal reaches it too

@@ -2,6 +2,9 @@ import numpy as np
 import pytest
 
 from services.train import data
+from services.train.augment import (NO_AUGMENT, Augment, augment_sample, draw_rolls, erase_rectangle, mirror_sample,
+                                    roll_sample, zoom_sample)
+from services.train.labels import read_labels, split_fraction
 from shared.camera import view_pose
 from shared.clustering import PoseClasses
 from shared.errors import DataSourceError
@@ -35,10 +38,10 @@ def test_same_named_shards_of_two_folders_keep_distinct_ids(tmp_path):
     second = write_toy_shards(tmp_path / "lifted", 4, 1, seed=5)
     assert [p.name for p in first] == [p.name for p in second]  # the same keys in same-named shards
     shards = data.resolve_shards([tmp_path / "shards", tmp_path / "lifted"])
-    labels = data.read_labels(shards, split="all")
+    labels = read_labels(shards, split="all")
     streamed = _ids(data.ShardStream(shards, split="all"), batch_size=4, num_workers=0)
     assert sorted(streamed) == sorted(labels.ids)
-    assert len(set(labels.ids)) == len(labels.ids) == 2 * len(data.read_labels(first, split="all").ids)
+    assert len(set(labels.ids)) == len(labels.ids) == 2 * len(read_labels(first, split="all").ids)
     assert {i.split("/")[0] for i in labels.ids} == {"shards", "lifted"}
 
 
@@ -71,12 +74,12 @@ def test_a_truncated_shard_does_not_stop_the_stream(toy_shards, tmp_path):
 
 def test_train_and_val_split_the_mocap_poses(toy_shards):
     shards = data.resolve_shards([toy_shards])
-    train = data.read_labels(shards, "train", 0.25).ids
-    val = data.read_labels(shards, "val", 0.25).ids
+    train = read_labels(shards, "train", 0.25).ids
+    val = read_labels(shards, "val", 0.25).ids
     assert not set(train) & set(val) and len(train) + len(val) == 96 and 10 < len(val) < 40
     # The split follows the MoCap pose, not the view or the key.
     label = {"mocap": {"id": "cmu/02_01", "frame": 7}}
-    assert data.split_fraction(label, "a") == data.split_fraction(dict(label, camera={}), "b")
+    assert split_fraction(label, "a") == split_fraction(dict(label, camera={}), "b")
 
 
 @pytest.mark.parametrize("num_shards", [4, 1])
@@ -97,7 +100,7 @@ def test_skipping_batches_resumes_the_same_stream(toy_shards, num_workers):
     shards = data.resolve_shards([toy_shards])
 
     def batches(skip):
-        stream = data.ShardStream(shards, "train", 0.2, augment=data.Augment(), shuffle_buffer=16, seed=1)
+        stream = data.ShardStream(shards, "train", 0.2, augment=Augment(), shuffle_buffer=16, seed=1)
         stream.set_epoch(2, skip, 4)
         return [(b["id"], b["image"].sum().item()) for b in
                 data.make_loader(stream, 4, num_workers, drop_last=True)]
@@ -137,7 +140,7 @@ def test_a_shuffling_stream_mixes_its_sources_in_every_batch(tmp_path):
     for i, path in enumerate(write_toy_shards(folders[1], 48, num_shards=4, seed=1)):
         path.rename(path.with_name(f"shard-{10 + i:05d}.tar"))  # sample ids name the shard: keep them apart
     shards = data.resolve_shards(folders)
-    sources = {sid: src for src, f in zip("ab", folders) for sid in data.read_labels(data.resolve_shards([f])).ids}
+    sources = {sid: src for src, f in zip("ab", folders) for sid in read_labels(data.resolve_shards([f])).ids}
     assert len(sources) == 96
     stream = data.ShardStream(shards, split="all", shuffle_buffer=4, seed=0)
     batches = [{sources[i] for i in b["id"]} for b in data.make_loader(stream, 8, 0, drop_last=True)]
@@ -148,14 +151,14 @@ def test_mirror_known_answer_and_twice_is_identity():
     rng = np.random.default_rng(0)
     s = make_sample(rng, POSE_NAMES.index("right_arm_up"), 0)
     vis = np.arange(14) % 3 > 0
-    image, p2, p3, v = data.mirror_sample(s.image, s.pose_2d, s.pose_3d, vis)
+    image, p2, p3, v = mirror_sample(s.image, s.pose_2d, s.pose_3d, vis)
     rw, lw = JOINT_INDEX["r_wrist"], JOINT_INDEX["l_wrist"]
     # The mirrored person's left wrist is where the right one was, reflected.
     np.testing.assert_allclose(p2[lw], [219.0 - s.pose_2d[rw, 0], s.pose_2d[rw, 1]])
     np.testing.assert_allclose(p3[lw], [-s.pose_3d[rw, 0], s.pose_3d[rw, 1], s.pose_3d[rw, 2]])
     assert v[lw] == vis[rw] and v[rw] == vis[lw]
     np.testing.assert_array_equal(image[:, 0], s.image[:, 219])
-    back = data.mirror_sample(image, p2, p3, v)
+    back = mirror_sample(image, p2, p3, v)
     np.testing.assert_array_equal(back[0], s.image)
     np.testing.assert_allclose(back[1], s.pose_2d, atol=1e-4)  # float32 round trip of 219 - u
     np.testing.assert_array_equal(back[2], s.pose_3d)
@@ -166,7 +169,7 @@ def test_a_flipped_sample_gets_the_class_of_its_flipped_pose(tmp_path):
     # Classes: stand, right arm up, and its mirror image (left arm up), in the camera frame.
     stand, right_up = (view_pose(base_poses()[POSE_NAMES.index(n)], 0.0, 0.0, 6000.0)[0]
                        for n in ("stand", "right_arm_up"))
-    left_up = data.mirror_sample(np.zeros((220, 220, 3), np.uint8), np.zeros((14, 2)), right_up, np.ones(14))[2]
+    left_up = mirror_sample(np.zeros((220, 220, 3), np.uint8), np.zeros((14, 2)), right_up, np.ones(14))[2]
     means = np.stack([stand, right_up, left_up]).astype(np.float32)
     classes = PoseClasses(means, np.zeros((3, 14, 2), np.float32), np.ones(3, np.int64))
     rng = np.random.default_rng(1)
@@ -176,7 +179,7 @@ def test_a_flipped_sample_gets_the_class_of_its_flipped_pose(tmp_path):
             w.write(f"{i}", encode_jpeg(s.image), s.label())
     shards = data.resolve_shards([tmp_path])
     plain = data.ShardStream(shards, "all", classes=classes)
-    flipped = data.ShardStream(shards, "all", classes=classes, augment=data.Augment(1.0, 0.0, 0.0))
+    flipped = data.ShardStream(shards, "all", classes=classes, augment=Augment(1.0, 0.0, 0.0))
     assert [int(x["label"]) for x in plain] == [1] * 4
     items = list(flipped)
     assert [int(x["label"]) for x in items] == [2] * 4
@@ -188,7 +191,7 @@ def test_zoom_moves_the_2d_pose_with_the_image():
     image = np.zeros((220, 220, 3), np.uint8)
     image[50, 60] = 255
     pose = np.tile([[60.0, 50.0]], (14, 1))
-    zoomed, moved = data.zoom_sample(image, pose, 1.1)
+    zoomed, moved = zoom_sample(image, pose, 1.1)
     u, v = np.round(moved[0]).astype(int)
     assert zoomed[v, u].max() > 100
     np.testing.assert_allclose(moved[0], [109.5 + 1.1 * (60 - 109.5), 109.5 + 1.1 * (50 - 109.5)])
@@ -198,7 +201,7 @@ def test_shift_moves_the_content_and_the_2d_pose_by_whole_pixels():
     image = np.zeros((220, 220, 3), np.uint8)
     image[50, 60] = 255
     pose = np.tile([[60.0, 50.0]], (14, 1))
-    shifted, moved = data.zoom_sample(image, pose, 1.0, (11.0, -7.0))
+    shifted, moved = zoom_sample(image, pose, 1.0, (11.0, -7.0))
     np.testing.assert_allclose(moved[0], [71.0, 43.0])
     assert shifted[43, 71].max() == 255 and shifted[50, 60].max() == 0
     assert shifted[:, :11].max() == 0  # the border that came in is black
@@ -207,12 +210,12 @@ def test_shift_moves_the_content_and_the_2d_pose_by_whole_pixels():
 def test_shift_jitter_stays_in_range_and_leaves_other_runs_streams_alone():
     image = np.zeros((220, 220, 3), np.uint8)
     pose_2d, pose_3d, vis = np.full((14, 2), 110.0, np.float32), np.zeros((14, 3), np.float32), np.ones(14)
-    shifts = [data.augment_sample(image, pose_2d, pose_3d, vis, data.Augment(0.0, 0.0, 0.0, shift_jitter=0.05),
+    shifts = [augment_sample(image, pose_2d, pose_3d, vis, Augment(0.0, 0.0, 0.0, shift_jitter=0.05),
                                   np.random.default_rng(i))[1][0] - 110.0 for i in range(200)]
     assert np.abs(shifts).max() <= 0.05 * 220 + 1e-4 and np.abs(shifts).max() > 0.9 * 0.05 * 220
     # Without a shift the draws are those of the code before it: flip, zoom, colour gains, in that order.
-    rng, aug = np.random.default_rng(3), data.Augment(0.5, 0.2, 0.1)
-    got = data.augment_sample(image + 100, pose_2d, pose_3d, vis, aug, np.random.default_rng(3))
+    rng, aug = np.random.default_rng(3), Augment(0.5, 0.2, 0.1)
+    got = augment_sample(image + 100, pose_2d, pose_3d, vis, aug, np.random.default_rng(3))
     flipped, scale, gains = rng.random() < 0.5, rng.uniform(0.9, 1.1), rng.uniform(0.8, 1.2, 3)
     assert got[4] == flipped
     np.testing.assert_allclose(got[1][0, 1], 109.5 + scale * (110.0 - 109.5), atol=1e-4)
@@ -224,7 +227,7 @@ def test_erase_rectangle_fills_one_rectangle_of_the_drawn_size_with_noise():
     image = np.full((220, 220, 3), 7, np.uint8)
     areas, aspects = [], []
     for seed in range(200):
-        out = data.erase_rectangle(image, np.random.default_rng(seed))
+        out = erase_rectangle(image, np.random.default_rng(seed))
         rows, cols = np.flatnonzero((out != 7).any(axis=(1, 2))), np.flatnonzero((out != 7).any(axis=(0, 2)))
         top, bottom, left, right = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
         outside = np.ones((220, 220), bool)
@@ -242,14 +245,14 @@ def test_erase_rectangle_fills_one_rectangle_of_the_drawn_size_with_noise():
 def test_erase_prob_keeps_the_labels_and_the_draws_before_it():
     image = np.full((220, 220, 3), 100, np.uint8)
     pose_2d, pose_3d, vis = np.full((14, 2), 110.0, np.float32), np.zeros((14, 3), np.float32), np.ones(14)
-    plain = data.augment_sample(image, pose_2d, pose_3d, vis, data.Augment(0.5, 0.2, 0.1), np.random.default_rng(5))
-    erased = data.augment_sample(image, pose_2d, pose_3d, vis, data.Augment(0.5, 0.2, 0.1, erase_prob=1.0),
+    plain = augment_sample(image, pose_2d, pose_3d, vis, Augment(0.5, 0.2, 0.1), np.random.default_rng(5))
+    erased = augment_sample(image, pose_2d, pose_3d, vis, Augment(0.5, 0.2, 0.1, erase_prob=1.0),
                                  np.random.default_rng(5))
     for a, b in zip(plain[1:], erased[1:]):
         np.testing.assert_array_equal(a, b)
     changed = (plain[0] != erased[0]).any(axis=2)
     assert 0.01 < changed.mean() <= 0.2 * 1.05
-    never = [data.augment_sample(image, pose_2d, pose_3d, vis, data.Augment(0.0, 0.0, 0.0, erase_prob=0.0),
+    never = [augment_sample(image, pose_2d, pose_3d, vis, Augment(0.0, 0.0, 0.0, erase_prob=0.0),
                                  np.random.default_rng(i))[0] for i in range(20)]
     assert all((im == 100).all() for im in never)
 
@@ -260,7 +263,7 @@ def test_roll_turns_the_image_with_the_labels():
     pose_3d[:, 1] = np.linspace(-700.0, 700.0, 14)
     pose_2d = np.stack([np.full(14, 109.5), 110 + np.linspace(-1, 1, 14) * 110 / 1.4], axis=1).astype(np.float32)
     image[int(round(pose_2d[0, 1])), 110] = 255  # a dot on the top joint
-    rolled, r2, r3 = data.roll_sample(image, pose_2d, pose_3d, 90.0)
+    rolled, r2, r3 = roll_sample(image, pose_2d, pose_3d, 90.0)
     u, v = np.round(r2[0]).astype(int)
     assert rolled[v - 1:v + 2, u - 1:u + 2].max() > 60  # the dot moved where the label says
     np.testing.assert_allclose(r3[:, 0], -pose_3d[:, 1], atol=1e-3)
@@ -269,9 +272,9 @@ def test_roll_turns_the_image_with_the_labels():
 
 def test_draw_rolls_share_and_range():
     rng = np.random.default_rng(0)
-    angles = data.draw_rolls(data.Augment(roll_prob=0.25, tilt_deg=20.0), rng, 20000)
+    angles = draw_rolls(Augment(roll_prob=0.25, tilt_deg=20.0), rng, 20000)
     # A quarter uniform over the circle (three quarters of which lie beyond 20 degrees), the rest tilts.
     assert abs(np.mean(np.abs(angles) > 20.0) - 0.25 * (160 / 180)) < 0.02
     assert np.abs(angles).max() <= 180.0 and np.abs(angles).max() > 170.0
-    assert np.all(data.draw_rolls(data.Augment(tilt_deg=5.0), rng, 1000) <= 5.0)
-    assert np.all(data.draw_rolls(data.NO_AUGMENT, rng, 100) == 0)
+    assert np.all(draw_rolls(Augment(tilt_deg=5.0), rng, 1000) <= 5.0)
+    assert np.all(draw_rolls(NO_AUGMENT, rng, 100) == 0)

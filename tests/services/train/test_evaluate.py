@@ -4,8 +4,12 @@ import numpy as np
 import pytest
 
 from services.train import evaluate
+from services.train import evaluation
+from services.train import predictors
+from shared import crops
 from shared.sources import read_id_list
-from services.train.data import read_labels, resolve_shards
+from services.train.data import resolve_shards
+from services.train.labels import read_labels
 from services.train.export import export_model
 from shared import sources
 from shared.camera import apply_affine, box_to_crop_affine, normalisation_box
@@ -23,7 +27,7 @@ def test_evaluation_known_answer_top1_oracle_and_classes():
     out = {"poses_2d": np.stack([gt_2d + [3.0, 4.0], gt_2d], axis=1),      # hypothesis 0: 5 px off
            "poses_3d": np.stack([gt_3d + [30.0, 40.0, 0.0], gt_3d], axis=1),  # 50 mm off, a translation
            "class_ids": np.array([[2, 1], [1, 2]]), "scores": np.array([[0.6, 0.4], [0.7, 0.3]])}
-    ev = evaluate.Evaluation()
+    ev = evaluation.Evaluation()
     ev.add(out, gt_2d, visible, gt_3d, gt_class=np.array([1, 1]))
     s = ev.summary()
     assert s["samples"] == 2 and s["k"] == 2
@@ -36,7 +40,7 @@ def test_evaluation_known_answer_top1_oracle_and_classes():
     # Every top-1 joint 5 px off, none lost; swapping a side would move joints tens of px off.
     assert s["pose_2d_profile"] == pytest.approx({"median": 5.0, "p90": 5.0, "gross_share": 0.0,
                                                   "gross_error_share": 0.0, "sides_oracle": 5.0})
-    ev1 = evaluate.Evaluation(k=1)  # the oracle may only pick the first hypothesis
+    ev1 = evaluation.Evaluation(k=1)  # the oracle may only pick the first hypothesis
     ev1.add(out, gt_2d, visible, gt_3d)
     assert ev1.summary()["pose_2d_px"]["oracle"]["all"] == pytest.approx(5.0)
 
@@ -53,7 +57,7 @@ def test_blazepose_landmarks_map_to_lsp_known_answer():
         lm[blaze[name]] = xy
     lm[0] = (120, 85)  # nose
     lm[[2, 5, 7, 8]] = [(125, 78), (115, 78), (132, 82), (108, 82)]  # l/r eye, l/r ear: mean (120, 80)
-    lsp = evaluate.blazepose_to_lsp(lm)
+    lsp = predictors.blazepose_to_lsp(lm)
     assert lsp.shape == (14, 2)
     for name, xy in named.items():
         assert lsp[JOINT_INDEX[name]] == pytest.approx(xy)
@@ -61,20 +65,20 @@ def test_blazepose_landmarks_map_to_lsp_known_answer():
     # Face point F = (120, 80) is 20 px above the shoulder midpoint; the shoulders are 40 px apart:
     # rise = max(0.6 * 20, 0.35 * 40) = 14 px above F.
     assert lsp[JOINT_INDEX["head_top"]] == pytest.approx((120, 66))
-    batch = evaluate.blazepose_to_lsp(np.stack([lm, lm + 5.0]))
+    batch = predictors.blazepose_to_lsp(np.stack([lm, lm + 5.0]))
     assert batch.shape == (2, 14, 2) and batch[1] == pytest.approx(lsp + 5.0)
     with pytest.raises(InvalidInputError, match="landmarks"):
-        evaluate.blazepose_to_lsp(lm[:17])
+        predictors.blazepose_to_lsp(lm[:17])
 
 
 def test_trained_model_beats_the_mean_pose_baseline(trained_run):
     result, settings = trained_run
     shards = resolve_shards(settings.shards)
     labels = read_labels(shards, "train", settings.val_fraction)
-    baseline = evaluate.MeanPosePredictor(labels.poses_2d.mean(0), labels.poses_3d.mean(0))
-    model = evaluate.TorchPredictor.from_checkpoint(result.checkpoint)
-    base = evaluate.evaluate_shards(baseline, shards, "val", settings.val_fraction, batch_size=16)
-    ours = evaluate.evaluate_shards(model, shards, "val", settings.val_fraction, batch_size=16)
+    baseline = predictors.MeanPosePredictor(labels.poses_2d.mean(0), labels.poses_3d.mean(0))
+    model = predictors.TorchPredictor.from_checkpoint(result.checkpoint)
+    base = evaluation.evaluate_shards(baseline, shards, "val", settings.val_fraction, batch_size=16)
+    ours = evaluation.evaluate_shards(model, shards, "val", settings.val_fraction, batch_size=16)
     assert base["samples"] == ours["samples"] == result.val["samples"]
     assert ours["pose_2d_px"]["top1"]["all"] < base["pose_2d_px"]["top1"]["all"]
     assert ours["mpjpe_mm"]["top1"] < base["mpjpe_mm"]["top1"]
@@ -101,7 +105,7 @@ def _pool():
 def test_pool_crops_map_the_ground_truth_into_the_220_frame():
     pool, crop_pose = _pool()
     for i in range(2):
-        crop, gt = evaluate.crop_pool_entry(pool, i)
+        crop, gt = crops.crop_pool_entry(pool, i)
         assert crop.shape == (220, 220, 3)
         np.testing.assert_allclose(gt, crop_pose, atol=1e-3)  # the box is similarity-invariant
         u, v = np.round(gt[JOINT_INDEX["head_top"]]).astype(int)
@@ -111,25 +115,25 @@ def test_pool_crops_map_the_ground_truth_into_the_220_frame():
 def test_pool_entries_become_rgb_network_inputs_and_the_refused_ones_are_counted():
     pool, crop_pose = _pool()
     pool.visible[1, 1:] = False  # one visible joint: no box
-    images, gts, vis, skipped = evaluate.crop_pool_entries(pool, [0, 1])
+    images, gts, vis, skipped = crops.crop_pool_entries(pool, [0, 1])
     assert images.shape == (1, 3, 220, 220) and images.dtype == np.float32 and skipped == 1
-    crop, gt = evaluate.crop_pool_entry(pool, 0)
+    crop, gt = crops.crop_pool_entry(pool, 0)
     np.testing.assert_array_equal(images[0], crop[:, :, ::-1].transpose(2, 0, 1))  # BGR -> RGB, channels first
     np.testing.assert_array_equal(gts[0], gt)
     assert vis.tolist() == [pool.visible[0].tolist()]
-    images, gts, vis, skipped = evaluate.crop_pool_entries(pool, [1])
+    images, gts, vis, skipped = crops.crop_pool_entries(pool, [1])
     assert (images.shape, gts.shape, vis.shape, skipped) == ((0, 3, 220, 220), (0, 14, 2), (0, 14), 1)
 
 
 def test_pool_evaluation_with_include_ids():
     pool, crop_pose = _pool()
-    exact = evaluate.MeanPosePredictor(crop_pose, np.zeros((14, 3)))
-    s = evaluate.evaluate_pool(exact, pool)
+    exact = predictors.MeanPosePredictor(crop_pose, np.zeros((14, 3)))
+    s = evaluation.evaluate_pool(exact, pool)
     assert s["samples"] == 2 and s["pose_2d_px"]["top1"]["all"] == pytest.approx(0.0, abs=1e-3)
     assert "mpjpe_mm" not in s  # no 3D ground truth in a 2D image set
-    assert evaluate.evaluate_pool(exact, pool, include_ids={"toy/b", "other/x"})["samples"] == 1
+    assert evaluation.evaluate_pool(exact, pool, include_ids={"toy/b", "other/x"})["samples"] == 1
     with pytest.raises(InvalidInputError, match="none of the 1 requested ids"):
-        evaluate.evaluate_pool(exact, pool, include_ids={"lspet/im00001"})
+        evaluation.evaluate_pool(exact, pool, include_ids={"lspet/im00001"})
 
 
 def test_id_lists_are_read_as_a_list_or_an_ids_object(tmp_path):
@@ -198,7 +202,7 @@ def test_the_baseline_can_come_from_shards_it_is_not_evaluated_on(toy_shards):
     assert name == "lsp:lspet-sample/mean-pose"
     labels = read_labels(resolve_shards([toy_shards]), "train", 0.05)
     pool = sources.load_pool([("lsp", folder)], mirror=False)
-    reference = evaluate.evaluate_pool(evaluate.MeanPosePredictor(labels.poses_2d.mean(0), labels.poses_3d.mean(0)),
+    reference = evaluation.evaluate_pool(predictors.MeanPosePredictor(labels.poses_2d.mean(0), labels.poses_3d.mean(0)),
                                        pool)
     assert report["results"][name]["pose_2d_px"] == reference["pose_2d_px"]
 
@@ -222,7 +226,7 @@ def test_a_model_folder_with_weights_gives_the_baseline_its_training_mean_pose(t
 
 
 def test_table_columns_line_up_for_long_names():
-    from services.train.evaluate import format_table
+    from services.train.evaluation import format_table
 
     groups = {g: 10.0 for g in ("feet", "knees", "hips", "hands", "elbows", "shoulders", "head", "all")}
     summary = {"samples": 5, "k": 50, "pose_2d_px": {"top1": groups, "oracle": groups}, "mpjpe_mm": {"top1": 1.0}}

@@ -6,9 +6,11 @@ import pytest
 import torch
 
 from services.train.export import export_model, export_onnx
-from services.train.models import ExportGraph, build_model
+from services.train.graph import ExportGraph
+from services.train.models import build_model
 from shared.errors import ModelCardError
-from shared.modelcard import OUTPUT_NAMES, WEIGHTS_NAME, load_model_card
+from services.common.onnx_model import load_model_card
+from shared.modelcard import OUTPUT_NAMES, WEIGHTS_NAME
 from shared.skeleton import JOINTS
 
 
@@ -86,7 +88,8 @@ def test_a_card_edited_after_export_is_refused(trained_run, tmp_path):
 
 def test_exported_weights_start_a_fine_tuning_run_and_give_the_same_graph(trained_run, toy_shards, tmp_path):
     from services.train.export import check_parity
-    from services.train.fit import RESUME_STATE, fit, graph_from_checkpoint, load_checkpoint
+    from services.train.checkpoint import RESUME_STATE, graph_from_checkpoint, load_checkpoint
+    from services.train.fit import fit
     from tests.services.train.conftest import toy_settings
 
     result, _ = trained_run
@@ -125,7 +128,7 @@ def test_same_ranking_allows_only_near_ties_to_swap():
 
 def test_check_parity_refuses_a_graph_that_is_not_the_exported_one(trained_run, tmp_path):
     from services.train.export import check_parity
-    from services.train.fit import graph_from_checkpoint, load_checkpoint
+    from services.train.checkpoint import graph_from_checkpoint, load_checkpoint
 
     result, _ = trained_run
     export_model(result.checkpoint, tmp_path / "model")

@@ -5,7 +5,8 @@ import pytest
 import torch
 from pydantic import ValidationError
 
-from services.train.fit import fit, load_checkpoint, lr_factor, resume_settings
+from services.train.checkpoint import load_checkpoint, resume_settings
+from services.train.fit import fit, lr_factor
 from shared.errors import DataSourceError, InvalidInputError
 from tests.services.train.conftest import TOY_CLASSES, toy_settings
 
@@ -82,7 +83,9 @@ def test_lr_schedule_warms_up_then_decays_to_the_floor():
 def test_classes_are_fitted_on_poses_rolled_like_training(toy_shards):
     import numpy as np
 
-    from services.train.data import Augment, read_labels, resolve_shards
+    from services.train.augment import Augment
+    from services.train.data import resolve_shards
+    from services.train.labels import read_labels
     from services.train.fit import rolled_labels
     from shared.camera import roll_view
 
@@ -198,7 +201,7 @@ def test_one_hot_soft_targets_train_exactly_like_hard_labels(toy_shards, tmp_pat
 
 
 def test_joint_l1_known_answer_counts_the_visible_joints_only():
-    from services.train.fit import joint_l1
+    from services.train.losses import joint_l1
 
     target = torch.zeros(1, 14, 2)
     pred = torch.zeros(1, 14, 2)
@@ -234,7 +237,7 @@ def test_hybrid_run_trains_its_2d_branch_and_exports_both_answers(toy_shards, tm
 
 
 def test_heatmap_ce_known_answers():
-    from services.train.fit import heatmap_ce
+    from services.train.losses import heatmap_ce
 
     visible = torch.ones(1, 14, dtype=torch.bool)
     target = torch.full((1, 14, 2), 110.0)
@@ -272,7 +275,8 @@ def test_heatmap_ce_known_answers():
 
 def test_the_heatmap_loss_joins_the_hybrid_loss_when_weighted(toy_shards, tmp_path):
     from services.train.data import ShardStream, make_loader, resolve_shards
-    from services.train.fit import batch_loss, graph_from_checkpoint, heatmap_ce
+    from services.train.checkpoint import graph_from_checkpoint
+    from services.train.losses import batch_loss, heatmap_ce
 
     result = fit(toy_settings(toy_shards, tmp_path / "hybrid", head="hybrid", max_steps=2, heatmap_weight=0.5))
     assert result.last_log["heatmap_ce"] > 0  # logged beside the loss
@@ -291,8 +295,11 @@ def test_the_heatmap_loss_joins_the_hybrid_loss_when_weighted(toy_shards, tmp_pa
 
 def test_validate_runs_the_net_once_per_batch_and_matches_the_two_pass_reference(toy_shards, tmp_path):
     from services.train.data import ShardStream, make_loader, resolve_shards
-    from services.train.evaluate import TorchPredictor, evaluate_batches
-    from services.train.fit import batch_loss, graph_from_checkpoint, validate
+    from services.train.evaluation import evaluate_batches
+    from services.train.predictors import TorchPredictor
+    from services.train.checkpoint import graph_from_checkpoint
+    from services.train.evaluation import validate
+    from services.train.losses import batch_loss
 
     result = fit(toy_settings(toy_shards, tmp_path / "hybrid", head="hybrid", max_steps=4))
     ckpt = load_checkpoint(result.checkpoint)
@@ -318,7 +325,7 @@ def test_validate_runs_the_net_once_per_batch_and_matches_the_two_pass_reference
 
 
 def test_precision_resolves_to_an_autocast_dtype(monkeypatch):
-    from services.train.fit import resolve_precision
+    from services.train.runtime import resolve_precision
 
     cpu = torch.device("cpu")
     assert resolve_precision("fp32", cpu) is None
@@ -331,7 +338,8 @@ def test_precision_resolves_to_an_autocast_dtype(monkeypatch):
 
 def test_bf16_autocast_loss_is_float32_and_close_to_the_float32_loss(trained_run, toy_shards):
     from services.train.data import ShardStream, make_loader, resolve_shards
-    from services.train.fit import batch_loss, graph_from_checkpoint
+    from services.train.checkpoint import graph_from_checkpoint
+    from services.train.losses import batch_loss
     from services.train.models import build_model
 
     _, classes = graph_from_checkpoint(load_checkpoint(trained_run[0].checkpoint), TOY_CLASSES)

@@ -4,7 +4,7 @@ import redis
 from rq import Queue, SimpleWorker
 
 from services.train import jobs
-from shared.modelcard import load_model_card
+from services.common.onnx_model import load_model_card
 from tests.support import REPO, burst
 
 

@@ -5,7 +5,7 @@ import pytest
 
 from services.train import lift
 from services.train.classes import load_classes
-from services.train.evaluate import crop_pool_entry
+from shared.crops import crop_pool_entry
 from shared.errors import InvalidInputError
 from shared.shards import decode_jpeg, iter_shard, list_shards
 from shared.skeleton import EVAL_JOINTS
@@ -107,7 +107,8 @@ def test_lift_reads_the_classes_of_a_checkpoint_file_like_those_of_its_run(train
 
 
 def test_lift_fix_sides_swaps_the_groups_the_model_answers_swapped(trained_run, tmp_path, monkeypatch):
-    from services.train.evaluate import OnnxPredictor, crop_pool_entries
+    from services.train.predictors import OnnxPredictor
+    from shared.crops import crop_pool_entries
     from services.train.export import export_model
     from shared.metrics import side_swap_gain
     from shared.skeleton import SIDE_GROUPS, swap_sides

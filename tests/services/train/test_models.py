@@ -3,6 +3,7 @@ import pytest
 import torch
 
 from services.train import models
+from services.train.graph import ExportGraph, decode_regression, unmirror_heatmaps, unzoom, zoom_centre, zoomed_size
 
 
 @pytest.mark.parametrize("arch", models.ARCHS)
@@ -154,7 +155,7 @@ def test_regression_encoding_known_values_and_round_trip():
     assert enc[0, :3].tolist() == pytest.approx([1.0, -0.5, 0.0])
     assert enc[0, 42:44].tolist() == pytest.approx([-1.0, -1.0])  # u = v = 0
     assert enc[0, 44:46].tolist() == pytest.approx([1.0, 0.0])
-    back_3d, back_2d = models.decode_regression(enc)
+    back_3d, back_2d = decode_regression(enc)
     torch.testing.assert_close(back_3d, pose_3d)
     torch.testing.assert_close(back_2d, pose_2d)
 
@@ -176,7 +177,7 @@ def test_export_graph_sorts_scores_and_gathers_class_means():
     net = models.build_model("compact", "classifier", 6).eval()
     means_3d = torch.arange(6.0).view(6, 1, 1).expand(6, 14, 3)
     means_2d = torch.arange(6.0).view(6, 1, 1).expand(6, 14, 2) * 10
-    graph = models.ExportGraph(net, means_3d, means_2d, top_k=50).eval()
+    graph = ExportGraph(net, means_3d, means_2d, top_k=50).eval()
     assert graph.top_k == 6  # min(top_k, K)
     scores, ids, p3, p2 = graph(torch.rand(3, 3, 220, 220) * 255)
     assert (scores[:, :-1] >= scores[:, 1:]).all() and torch.allclose(scores.sum(1), torch.ones(3))
@@ -206,7 +207,7 @@ def _hybrid_graph(refine, k=6):
     net = models.build_model("compact", "hybrid", k).eval()
     means_3d = torch.randn(k, 14, 3) * 300
     means_2d = means_3d[..., :2] * 0.1 + 110 + torch.randn(k, 14, 2)
-    return net, means_3d, means_2d, models.ExportGraph(net, means_3d, means_2d, top_k=4, refine=refine).eval()
+    return net, means_3d, means_2d, ExportGraph(net, means_3d, means_2d, top_k=4, refine=refine).eval()
 
 
 def test_hybrid_graph_places_every_class_mean_on_the_branch_2d_pose():
@@ -241,7 +242,7 @@ def test_the_flip_graph_runs_on_the_device_of_its_net(refine):
     # Every tensor of the answer stage lives on the graph's device: the "meta" device (shapes only)
     # stands in for a GPU, and any CPU-built constant would fail to mix with it.
     net = models.build_model("compact", "hybrid", 6).eval()
-    graph = models.ExportGraph(net, torch.randn(6, 14, 3) * 300, torch.rand(6, 14, 2) * 220, top_k=3,
+    graph = ExportGraph(net, torch.randn(6, 14, 3) * 300, torch.rand(6, 14, 2) * 220, top_k=3,
                                refine=refine, flip=True).eval().to("meta")
     with torch.no_grad():
         shapes = [tuple(o.shape) for o in graph(torch.empty(2, 3, 220, 220, device="meta"))]
@@ -253,9 +254,9 @@ def test_unmirror_heatmaps_puts_a_mirrored_peak_back_on_the_image_joint():
     # (joint 5) in the image's column w - 1 - c; the rows stay.
     h = torch.full((1, 14, 3, 4), -50.0)
     h[0, 0, 2, 0] = 50.0
-    back = models.unmirror_heatmaps(h)
+    back = unmirror_heatmaps(h)
     assert back[0, 5, 2, 3] == 50.0 and back[0, 5].sum() == 50.0 - 11 * 50.0
-    torch.testing.assert_close(models.unmirror_heatmaps(back), h)  # an involution
+    torch.testing.assert_close(unmirror_heatmaps(back), h)  # an involution
 
 
 def test_the_flip_averages_the_heatmap_scores_so_a_sure_pass_outvotes_a_hesitating_one():
@@ -274,7 +275,7 @@ def test_the_flip_averages_the_heatmap_scores_so_a_sure_pass_outvotes_a_hesitati
         return torch.zeros(1, 2), h
 
     net.forward = forward
-    graph = models.ExportGraph(net, torch.zeros(2, 14, 3), torch.zeros(2, 14, 2), top_k=1, flip=True)
+    graph = ExportGraph(net, torch.zeros(2, 14, 3), torch.zeros(2, 14, 2), top_k=1, flip=True)
     image = torch.zeros(1, 3, 220, 220)
     image[0, 0, 0, -1] = 1.0  # the mirrored image has its marker at [0, 0]
     with torch.no_grad():
@@ -299,7 +300,7 @@ def test_test_time_flip_answers_an_image_and_its_mirror_alike(head):
     mirrored[..., 0] *= -1
     means_3d = torch.cat([base, mirrored[:, FLIP_PERM]])  # classes 0-2 and their mirrors 3-5
     assert mirror_classes(means_3d.numpy()).tolist() == [3, 4, 5, 0, 1, 2]
-    graph = models.ExportGraph(net, means_3d, torch.rand(6, 14, 2) * 220, top_k=6, flip=True).eval()
+    graph = ExportGraph(net, means_3d, torch.rand(6, 14, 2) * 220, top_k=6, flip=True).eval()
     x = torch.rand(1, 3, 220, 220) * 255
     with torch.no_grad():
         scores, ids, _, p2 = graph(x)
@@ -310,13 +311,13 @@ def test_test_time_flip_answers_an_image_and_its_mirror_alike(head):
         torch.testing.assert_close(p2_m[0, 0, FLIP_PERM] * torch.tensor([-1.0, 1.0]) + torch.tensor([219.0, 0.0]),
                                    p2[0, 0], rtol=1e-5, atol=1e-3)
     with pytest.raises(ValueError, match="class head"):
-        models.ExportGraph(models.build_model("compact", "regressor", 6), flip=True)
+        ExportGraph(models.build_model("compact", "regressor", 6), flip=True)
 
 
 def test_zoomed_size_rounds_to_a_centred_side_and_refuses_a_zoom_out():
-    assert [models.zoomed_size(z) for z in (1.0, 1.1, 1.15, 1.2)] == [220, 242, 252, 264]
+    assert [zoomed_size(z) for z in (1.0, 1.1, 1.15, 1.2)] == [220, 242, 252, 264]
     with pytest.raises(ValueError, match="zoom >= 1"):
-        models.zoomed_size(0.9)
+        zoomed_size(0.9)
 
 
 def test_zoom_centre_is_the_zoom_affine_warp():
@@ -327,16 +328,16 @@ def test_zoom_centre_is_the_zoom_affine_warp():
 
     image = np.random.default_rng(0).uniform(0, 255, (220, 220, 3)).astype(np.float32)
     want = cv2.warpAffine(image, zoom_affine(220, 220, 242 / 220), (220, 220), flags=cv2.INTER_LINEAR)
-    got = models.zoom_centre(torch.from_numpy(image.transpose(2, 0, 1)[None].copy()), 242)[0].numpy()
+    got = zoom_centre(torch.from_numpy(image.transpose(2, 0, 1)[None].copy()), 242)[0].numpy()
     assert np.abs(got.transpose(1, 2, 0) - want).max() < 0.05  # OpenCV's weights are fixed point
 
 
 def test_unzoom_known_answers():
     # Zoomed 1.1 about the centre pixel 109.5: the centre stays, the zoomed frame's 0 is 109.5 - 109.5 / 1.1.
     points = torch.tensor([[109.5, 109.5], [0.0, 219.0]])
-    got = models.unzoom(points, 1.1)
+    got = unzoom(points, 1.1)
     torch.testing.assert_close(got, torch.tensor([[109.5, 109.5], [109.5 / 11, 219.0 - 109.5 / 11]]))
-    assert models.unzoom(points, 1.0) is points
+    assert unzoom(points, 1.0) is points
 
 
 def test_a_zoomed_graph_answers_where_the_joint_is_in_the_crop():
@@ -353,16 +354,16 @@ def test_a_zoomed_graph_answers_where_the_joint_is_in_the_crop():
     blob = torch.from_numpy(np.exp(-((xx - 50.0) ** 2 + (yy - 80.0) ** 2) / 18.0)).float()
     image = blob.expand(1, 3, 220, 220).contiguous()
     means = torch.zeros(2, 14, 3), torch.zeros(2, 14, 2)
-    plain = models.ExportGraph(net, *means, top_k=1)
-    zoomed = models.ExportGraph(net, *means, top_k=1, zoom=1.1)
+    plain = ExportGraph(net, *means, top_k=1)
+    zoomed = ExportGraph(net, *means, top_k=1, zoom=1.1)
     with torch.no_grad():
-        at, seen = plain(image)[3][0, 0, 0], plain(models.zoom_centre(image, 242))[3][0, 0, 0]
+        at, seen = plain(image)[3][0, 0, 0], plain(zoom_centre(image, 242))[3][0, 0, 0]
         back = zoomed(image)[3][0, 0, 0]
     torch.testing.assert_close(at, torch.tensor([50.5, 80.5]), rtol=0, atol=1e-2)
     torch.testing.assert_close(seen, torch.tensor([109.5 - 59.5 * 1.1, 109.5 - 29.5 * 1.1]) + 0.5, rtol=0, atol=2e-2)
     torch.testing.assert_close(back, torch.tensor([50.0, 80.0]) + 0.5 / 1.1, rtol=0, atol=2e-2)
     assert plain.seen(image) is image  # no zoom: the crop itself
-    assert torch.equal(zoomed.seen(image), models.zoom_centre(image, 242))
+    assert torch.equal(zoomed.seen(image), zoom_centre(image, 242))
 
 
 def test_soft_argmax_answers_float32_px_for_bfloat16_scores():

@@ -1,4 +1,4 @@
-"""The model-card contract, checked on tiny hand-built ONNX graphs (no torch needed)."""
+"""The model-card contract, checked by opening tiny hand-built ONNX graphs (no torch needed)."""
 
 import json
 
@@ -8,6 +8,7 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper
 
+from services.common.onnx_model import load_model_card
 from shared import modelcard
 from shared.errors import ModelCardError
 from shared.shards import sha256_file
@@ -58,7 +59,7 @@ def _write(model_dir, card):
 def test_a_matching_card_loads(tmp_path, head, k, t):
     _contract_onnx(tmp_path / "model.onnx", t)
     _write(tmp_path, _card(tmp_path, head, k))
-    card = modelcard.load_model_card(tmp_path)
+    card = load_model_card(tmp_path)
     assert card["top_k"] == t
     out = ort.InferenceSession(str(tmp_path / "model.onnx")).run(None, {"image": np.zeros((2, 3, 220, 220),
                                                                                           np.float32)})
@@ -80,7 +81,7 @@ def test_a_card_that_does_not_match_is_refused(tmp_path, change, field):
     change(card)
     _write(tmp_path, card)
     with pytest.raises(ModelCardError) as err:
-        modelcard.load_model_card(tmp_path)
+        load_model_card(tmp_path)
     assert err.value.fields["field"] == field
 
 
@@ -93,17 +94,17 @@ def test_a_graph_that_breaks_the_contract_is_refused(tmp_path, graph, field):
     _contract_onnx(tmp_path / "model.onnx", **graph)
     _write(tmp_path, _card(tmp_path))
     with pytest.raises(ModelCardError) as err:
-        modelcard.load_model_card(tmp_path)
+        load_model_card(tmp_path)
     assert err.value.fields["field"] == field
 
 
 def test_missing_or_broken_files_are_clear_errors(tmp_path):
     with pytest.raises(ModelCardError, match="model.json not found"):
-        modelcard.load_model_card(tmp_path)
+        load_model_card(tmp_path)
     (tmp_path / "model.json").write_text("{not json")
     with pytest.raises(ModelCardError, match="unreadable JSON"):
-        modelcard.load_model_card(tmp_path)
+        load_model_card(tmp_path)
     (tmp_path / "model.onnx").write_bytes(b"not an onnx graph")
     _write(tmp_path, _card(tmp_path))
     with pytest.raises(ModelCardError, match="onnxruntime cannot load"):
-        modelcard.load_model_card(tmp_path)
+        load_model_card(tmp_path)
