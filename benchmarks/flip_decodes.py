@@ -30,11 +30,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from shared.crops import crop_pool_entries
 from services.train.checkpoint import graph_from_checkpoint, load_checkpoint
 from services.train.graph import FLIP_SHIFT_PX, ExportGraph, unmirror_heatmaps, unzoom
 from services.train.models import cell_centres, soft_argmax
 from shared.camera import CROP_SIZE
+from shared.crops import crop_pool_entries
 from shared.metrics import GROSS_ERROR_PX, error_profile, group_errors, pose_2d_error
 from shared.skeleton import FLIP_PERM, JOINTS, SIDE_GROUPS
 from shared.sources import load_pool, mirror_pose, read_id_list

@@ -25,12 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
-from services.train.classes import fit_pose_classes
 from services.train.augment import Augment, draw_rolls
+from services.train.classes import fit_pose_classes
+from shared.annotations import read_lsp_annotations
 from shared.camera import apply_affine, box_to_crop_affine, normalisation_box, roll_view, sample_views, view_pose
 from shared.clustering import nearest_2d
 from shared.mocap import build_library
-from shared.annotations import read_lsp_annotations
 from shared.sources import read_id_list
 from shared.synthesis import select_poses
 

@@ -44,15 +44,15 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
-from services.train.config import BRANCH_PARTS
+from scripts.toydata import write_toy_shards
 from services.train.augment import Augment
+from services.train.config import BRANCH_PARTS
 from services.train.data import ShardStream, resolve_shards
 from services.train.export import export_onnx
-from services.train.losses import batch_loss
-from services.train.runtime import resolve_precision
 from services.train.graph import ExportGraph
+from services.train.losses import batch_loss
 from services.train.models import build_model
-from scripts.toydata import write_toy_shards
+from services.train.runtime import resolve_precision
 
 
 REPO = Path(__file__).resolve().parents[1]

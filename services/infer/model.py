@@ -17,10 +17,10 @@ import cv2
 import numpy as np
 import onnxruntime as ort
 
+from services.common.onnx_model import open_session
 from shared.camera import CROP_SIZE
 from shared.errors import InvalidInputError
 from shared.imaging import crop_points_to_image, decode_image, letterbox_image
-from services.common.onnx_model import open_session
 from shared.modelcard import INPUT_NAME, OUTPUT_NAMES
 from shared.render import draw_pose_3d, draw_skeleton, tile_images
 

@@ -19,8 +19,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from shared.errors import InvalidInputError
 from services.train.checkpoint import checkpoint_parts, weights_only
+from shared.errors import InvalidInputError
 
 #: The checkpoint fields that make two runs one network (with the tensors' names and shapes).
 SAME_NETWORK = ("arch", "head", "num_classes")

@@ -15,8 +15,8 @@ import numpy as np
 
 from services.train.checkpoint import load_checkpoint
 from services.train.data import resolve_shards
-from services.train.labels import read_labels
 from services.train.evaluation import counting_misses, evaluate_pool, evaluate_shards, format_table
+from services.train.labels import read_labels
 from services.train.predictors import (MeanPosePredictor, MediaPipePredictor, OnnxPredictor, Predictor,
                                        TorchPredictor)
 from services.train.runtime import resolve_device

@@ -21,8 +21,8 @@ import torch
 
 from services.train.config import POSE_2D_WEIGHT
 from services.train.data import ShardStream, make_loader
-from services.train.losses import batch_loss
 from services.train.graph import ExportGraph
+from services.train.losses import batch_loss
 from services.train.models import PoseNet, join_heads
 from services.train.predictors import Predictor, answer_arrays
 from shared.clustering import PoseClasses

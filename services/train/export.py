@@ -24,13 +24,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from services.common.onnx_model import load_model_card
+from services.train.card import build_card
+from services.train.checkpoint import graph_from_checkpoint, load_checkpoint, save_atomic, weights_only
 from shared.camera import CROP_SIZE
 from shared.errors import ModelCardError
 from shared.modelcard import CARD_NAME, INPUT_NAME, MAX_TOP_K, ONNX_NAME, OUTPUT_NAMES, WEIGHTS_NAME
 from shared.shards import write_json_atomic
-from services.common.onnx_model import load_model_card
-from services.train.card import build_card
-from services.train.checkpoint import graph_from_checkpoint, load_checkpoint, save_atomic, weights_only
 
 OPSET = 17
 PARITY_ATOL = 1e-4

@@ -49,14 +49,14 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from services.train.augment import Augment, draw_rolls
 from services.train.checkpoint import (CHECKPOINT_FORMAT, CHECKPOINT_NAME, describe_manifests, grown_parts,
                                        init_weights, load_checkpoint, load_init, log_until, save_atomic)
 from services.train.classes import fit_pose_classes, save_classes
 from services.train.config import Settings
-from services.train.augment import Augment, draw_rolls
 from services.train.data import ShardStream, make_loader, resolve_shards
-from services.train.labels import LabelSet, read_labels
 from services.train.evaluation import validate
+from services.train.labels import LabelSet, read_labels
 from services.train.losses import batch_loss
 from services.train.models import CLASS_HEADS, PoseNet, build_model
 from services.train.runtime import (resolve_device, resolve_precision, rng_state, seed_everything, set_rng_state,

@@ -44,18 +44,18 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.clustering import PoseClasses, assign_classes_2d
-from shared.errors import InvalidInputError
-from shared.shards import (chunk_range, claim_output, code_version, encode_jpeg, finished_manifest, sample_label,
-                           sha256_file, shard_name, ShardWriter, write_manifest)
-from shared.metrics import side_swap_gain
-from shared.skeleton import EVAL_JOINTS, SIDE_GROUPS, swap_sides
-from shared.crops import crop_pool_entries, crop_pool_entry
-from shared.sources import Pool, check_excluded, load_pool, read_id_list
-from shared.synthesis import sample_key
+from services.train.checkpoint import classes_from_checkpoint, load_checkpoint
 from services.train.classes import load_classes
 from services.train.predictors import OnnxPredictor, Predictor
-from services.train.checkpoint import classes_from_checkpoint, load_checkpoint
+from shared.clustering import PoseClasses, assign_classes_2d
+from shared.crops import crop_pool_entries, crop_pool_entry
+from shared.errors import InvalidInputError
+from shared.metrics import side_swap_gain
+from shared.shards import (chunk_range, claim_output, code_version, encode_jpeg, finished_manifest, sample_label,
+                           sha256_file, shard_name, ShardWriter, write_manifest)
+from shared.skeleton import EVAL_JOINTS, SIDE_GROUPS, swap_sides
+from shared.sources import Pool, check_excluded, load_pool, read_id_list
+from shared.synthesis import sample_key
 
 MIN_VISIBLE = 2  # the normalisation box needs two joints
 

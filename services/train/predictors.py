@@ -16,10 +16,10 @@ import torch
 
 from services.common.onnx_model import open_session
 from services.train.checkpoint import graph_from_checkpoint, load_checkpoint
+from shared.annotations import coco_to_lsp
 from shared.errors import InvalidInputError, ShapeError
 from shared.modelcard import MAX_TOP_K, OUTPUT_NAMES
 from shared.skeleton import COCO_KEYPOINTS, NUM_JOINTS
-from shared.annotations import coco_to_lsp
 
 
 class Predictor(Protocol):

@@ -2,11 +2,11 @@
 
 import json
 
-from services.train.export import check_parity
+from services.common.onnx_model import load_model_card
 from services.train.checkpoint import RESUME_STATE, graph_from_checkpoint, load_checkpoint
+from services.train.export import check_parity
 from services.train.graph import zoomed_size
 from shared.camera import CROP_SIZE
-from services.common.onnx_model import load_model_card
 from shared.modelcard import ONNX_NAME, WEIGHTS_NAME
 from shared.sources import read_id_list
 from tests.support import REPO

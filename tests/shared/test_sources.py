@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import scipy.io
 
-from shared.errors import DataSourceError, EmptyPoolError, InvalidInputError, ShapeError
-from shared.skeleton import FLIP_PERM, JOINT_INDEX, JOINTS, NUM_JOINTS
 from shared.annotation_faults import annotation_faults, find_crossed_torsos
 from shared.annotations import (coco_to_lsp, read_coco_annotations, read_lsp_annotations, read_lsp_joints,
                                 read_mpii_annotations)
+from shared.errors import DataSourceError, EmptyPoolError, InvalidInputError, ShapeError
+from shared.skeleton import FLIP_PERM, JOINT_INDEX, JOINTS, NUM_JOINTS
 from shared.sources import load_pool, mirror_pose, mirror_visible, pool_image, split_ids, subset_pool
 from tests.support import FIXTURES
 

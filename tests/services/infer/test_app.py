@@ -17,9 +17,9 @@ import httpx
 import numpy as np
 import pytest
 
+from scripts.fixture_model import MEAN, STD, example_crop, make_params
 from services.infer.schemas import EXAMPLE_ESTIMATE, EstimateResponse
 from shared.skeleton import JOINTS
-from scripts.fixture_model import MEAN, STD, example_crop, make_params
 from tests.services.infer.support import encode, upload, uniform
 
 PARAMS = make_params()

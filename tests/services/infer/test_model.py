@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
+from scripts.fixture_model import example_crop, make_params
 from services.infer.model import estimate_image, estimate_upload, load_model, render_estimate
 from shared.errors import ImageDecodeError, InvalidInputError
-from scripts.fixture_model import example_crop, make_params
 from tests.services.infer.support import encode
 
 PARAMS = make_params()

@@ -16,8 +16,8 @@ from rq.job import JobStatus as RqStatus
 from services.synth import chunks, jobs
 from services.synth.schemas import ImageSource, JobState, MocapSource, SynthesisSpec
 from shared.errors import DataSourceError, InvalidInputError, PathOutsideRootError
-from shared.shards import chunk_range, code_version, iter_shard, list_shards, sha256_file
 from shared.mocap import MOCAP_FORMATS
+from shared.shards import chunk_range, code_version, iter_shard, list_shards, sha256_file
 from shared.sources import FORMATS
 from shared.synthesis import sample_key
 from tests.services.synth.support import check_sample, fixture_spec

@@ -4,8 +4,8 @@ import torch
 
 from services.train.__main__ import main as train_main
 from services.train.average import average_checkpoints
-from services.train.export import export_model
 from services.train.checkpoint import load_checkpoint, model_from_checkpoint, save_atomic
+from services.train.export import export_model
 from shared.errors import InvalidInputError
 
 

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from scripts.toydata import POSE_NAMES, base_poses, make_sample, write_toy_shards
 from services.train import data
 from services.train.augment import (NO_AUGMENT, Augment, augment_sample, draw_rolls, erase_rectangle, mirror_sample,
                                     roll_sample, zoom_sample)
@@ -10,7 +11,6 @@ from shared.clustering import PoseClasses
 from shared.errors import DataSourceError
 from shared.shards import ShardWriter, encode_jpeg, list_shards
 from shared.skeleton import JOINT_INDEX
-from scripts.toydata import POSE_NAMES, base_poses, make_sample, write_toy_shards
 
 
 def _ids(stream, **loader):

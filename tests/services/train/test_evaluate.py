@@ -3,20 +3,17 @@ import json
 import numpy as np
 import pytest
 
-from services.train import evaluate
-from services.train import evaluation
-from services.train import predictors
-from shared import crops
-from shared.sources import read_id_list
+from scripts.toydata import base_poses
+from services.train import evaluate, evaluation, predictors
 from services.train.data import resolve_shards
-from services.train.labels import read_labels
 from services.train.export import export_model
-from shared import sources
+from services.train.labels import read_labels
+from shared import crops, sources
 from shared.camera import apply_affine, box_to_crop_affine, normalisation_box
 from shared.errors import DataSourceError, InvalidInputError
 from shared.skeleton import JOINT_INDEX
+from shared.sources import read_id_list
 from tests.support import REPO
-from scripts.toydata import base_poses
 
 
 def test_evaluation_known_answer_top1_oracle_and_classes():

@@ -5,11 +5,11 @@ import onnxruntime as ort
 import pytest
 import torch
 
+from services.common.onnx_model import load_model_card
 from services.train.export import export_model, export_onnx
 from services.train.graph import ExportGraph
 from services.train.models import build_model
 from shared.errors import ModelCardError
-from services.common.onnx_model import load_model_card
 from shared.modelcard import OUTPUT_NAMES, WEIGHTS_NAME
 from shared.skeleton import JOINTS
 

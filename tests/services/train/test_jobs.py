@@ -3,8 +3,8 @@
 import redis
 from rq import Queue, SimpleWorker
 
-from services.train import jobs
 from services.common.onnx_model import load_model_card
+from services.train import jobs
 from tests.support import REPO, burst
 
 
