@@ -45,7 +45,7 @@ SEGMENTS: dict[str, tuple[tuple[int, int], ...]] = {
         ("shoulder_width", (("r_shoulder", "l_shoulder"),)),
         ("upper_arm", (("r_shoulder", "r_elbow"), ("l_shoulder", "l_elbow"))),
         ("forearm", (("r_elbow", "r_wrist"), ("l_elbow", "l_wrist"))),
-        ("neck_to_head_top", (("neck", "head_top"),)),
+        ("neck_to_head", (("neck", "head_top"),)),
     )
 }
 

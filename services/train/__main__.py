@@ -24,6 +24,7 @@ from pydantic import ValidationError
 from shared.errors import PoseError
 from shared.sources import parse_source_arg
 from services.train.config import Settings
+from services.train.heldout import add_heldout_options, run_heldout_from_args
 
 
 def _add_settings_options(parser: argparse.ArgumentParser, only: tuple[str, ...] | None = None) -> None:
@@ -68,6 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_eval.add_argument("--exclude-ids", type=Path, help="JSON file: leave these ids of --lsp out")
     p_eval.add_argument("--out", type=Path, help="write the results as JSON here")
     _add_settings_options(p_eval, ("shards", "val_fraction", "eval_batch_size", "oracle_k", "device"))
+    add_heldout_options(p_eval)
 
     p_exp = sub.add_parser("export", help="export a checkpoint to model.onnx + model.json")
     p_exp.add_argument("--checkpoint", type=Path, required=True, help="a checkpoint.pt (or its run directory)")
@@ -141,6 +143,12 @@ def _run(name: str, args: dict, command: str) -> int:
         from services.train.evaluate import run_eval
 
         defaults = Settings()
+        if args["heldout_3d"] is not None:
+            from services.train.fit import resolve_device
+
+            print(run_heldout_from_args(args, str(resolve_device(args.get("device", defaults.device))))["table"])
+            if "shards" not in args and args["lsp"] is None:
+                return 0
         report = run_eval(
             model_dir=args["model"], checkpoint=args["checkpoint"], baseline=args["baseline"],
             shards=args.get("shards", defaults.shards), split=args["split"], baseline_shards=args["baseline_shards"],

@@ -105,7 +105,7 @@ def test_segment_lengths_of_a_hand_built_pose():
         pose[JOINT_INDEX[name]] = xyz
     lengths = segment_lengths(pose)
     assert lengths["thigh"].tolist() == [450.0, 400.0] and lengths["hip_width"].tolist() == [260.0]
-    assert lengths["forearm"].tolist() == [250.0, 250.0] and lengths["neck_to_head_top"].tolist() == [240.0]
+    assert lengths["forearm"].tolist() == [250.0, 250.0] and lengths["neck_to_head"].tolist() == [240.0]
     med = median_segment_lengths(np.stack([pose, 2 * pose, 3 * pose]))
     assert med["thigh"] == pytest.approx(2 * 425.0)  # the median of 450, 400, 900, 800, 1350, 1200
     assert med["shoulder_width"] == pytest.approx(720.0) and set(med) == set(SEGMENTS)
