@@ -1,6 +1,7 @@
 """The default model's recipe: synthesise, fit, evaluate on held-out real photos, export.
 
-    python -m recipes.default.recipe [synth|fit|lift|finetune|eval|export|regressor|all|sweep|extend|park|reexport]
+    python -m recipes.default.recipe [synth|fit|lift|finetune|eval|export|heldout3d|regressor|all|sweep|extend|park|
+        reexport]
         [--root DIR] [--attempt N]
 
 Steps:
@@ -18,6 +19,8 @@ Steps:
 - ``export``: the run named by config ``ship`` to models/default/, with its
   torch weights (weights.pt: ``fit --init-from models/default/weights.pt``
   fine-tunes the default model on other data).
+- ``heldout3d``: the shipped model's 3D answers on a MoCap subject and photos that training never saw
+  (recipes/default/heldout3d.py), with the fixed-pose baselines, in ROOT/eval_heldout3d.json.
 - ``regressor``: the holistic regressor baseline (synthetic images alone).
 - ``sweep`` (not part of ``all``; after ``synth``): K and the architecture
   compared on the held-out real photos, each candidate of config ``sweep``
@@ -58,6 +61,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from recipes.default.heldout3d import heldout3d
 from shared.modelcard import CARD_NAME, WEIGHTS_NAME
 from shared.shards import list_shards, sha256_file
 
@@ -493,7 +497,7 @@ def unpark(carried: Path, base: Path) -> None:
           + (f"; note: the shards of {changed} differ from the ones it trained on" if changed else ""))
 
 
-STEPS = ("synth", "fit", "lift", "finetune", "eval", "export", "regressor")
+STEPS = ("synth", "fit", "lift", "finetune", "eval", "export", "heldout3d", "regressor")
 #: Steps that ``all`` leaves out.
 EXTRA_STEPS = ("sweep", "extend", "park", "reexport")
 
@@ -516,7 +520,7 @@ def main(argv: list[str] | None = None) -> None:
             {"extend": extend, "park": park}[step](cfg, root, args.attempt)
         else:
             {"synth": synth, "fit": fit, "lift": lift, "finetune": finetune, "eval": evaluate,
-             "regressor": regressor, "sweep": sweep, "reexport": reexport}[step](cfg, root)
+             "regressor": regressor, "sweep": sweep, "reexport": reexport, "heldout3d": heldout3d}[step](cfg, root)
 
 
 if __name__ == "__main__":
