@@ -30,7 +30,7 @@ import numpy as np
 
 from shared.camera import DISTANCE_RANGE_MM, view_pose
 from shared.errors import DataSourceError, InvalidInputError
-from shared.metrics import mean_visible_error, pose_2d_error
+from shared.metrics import mean_visible_error, pa_mpjpe, pose_2d_error
 from shared.mocap import build_library, source_prefix
 from shared.pose3d import ALIGNMENTS, paired_comparison, per_sample_errors, summarise_hypotheses
 from shared.shards import decode_jpeg, iter_shard, list_shards
@@ -127,7 +127,8 @@ def score_answers(answers: dict[str, tuple[np.ndarray, np.ndarray]], truth: Held
 
     answers: {name: (poses_3d (N, T, 14, 3) mm, poses_2d (N, T, 14, 2) px)}.
     Returns {"results": {name: ``summarise_hypotheses`` + "pose_2d_px" (top-1,
-    13 joints) + "per_sample_top1" ({alignment: N floats})}, "paired": {name:
+    13 joints), "pa_mpjpe_13_top1" (the top-1 PA-MPJPE over the paper's 13
+    joints, aligned on them) and "per_sample_top1" ({alignment: N floats})}, "paired": {name:
     {alignment: ``paired_comparison`` against reference}} (when reference is
     among the answers)}.
     """
@@ -136,6 +137,7 @@ def score_answers(answers: dict[str, tuple[np.ndarray, np.ndarray]], truth: Held
     for name, (p3, p2) in answers.items():
         summary = summarise_hypotheses(p3, truth.pose_3d, ks=BEST_OF)
         summary["pose_2d_px"] = mean_visible_error(pose_2d_error(p2[:, 0], truth.pose_2d, visible))
+        summary["pa_mpjpe_13_top1"] = float(pa_mpjpe(p3[:, 0], truth.pose_3d).mean())
         top1[name] = per_sample_errors(p3, truth.pose_3d)
         summary["per_sample_top1"] = {a: [round(float(v), 3) for v in e] for a, e in top1[name].items()}
         results[name] = summary
@@ -266,6 +268,8 @@ def format_heldout_table(report: dict) -> str:
         cells = "|".join("".join(_cell(s[a].get(c, {}).get("all", float("nan")))
                                  for c in ("top1", "best_of_5", "best_of_all")) + "  " for a in ALIGNMENTS)
         lines.append(f"{name:<{name_w}}{s['k']:>4} |{cells}|{_cell(s['pose_2d_px'])}")
+    lines.append("top-1 PA-MPJPE over the 13 joints of the paper (all but the neck): " + "; ".join(
+        f"{name} {s['pa_mpjpe_13_top1']:.1f}" for name, s in results.items()))
     for name, by in report["paired"].items():
         lines.append(f"{name} against {report['reference']}, top-1 sample by sample (negative: better): " + "; ".join(
             f"{a} {p['mean_difference']:+.1f} ± {p['standard_error']:.1f} mm, wins {100 * p['share_won']:.1f} %"
@@ -292,12 +296,16 @@ def _groups_table(results: dict, name_w: int) -> list[str]:
 def _segments_table(results: dict, name_w: int) -> list[str]:
     first = next(iter(results.values()))["segments_mm"]
     names = list(first["truth"])
-    lines = ["median segment lengths (mm): the truth, then each answer's top-1 and best of all (by PA-MPJPE)",
+    lines = ["median segment lengths (mm): the truth, then each answer's top-1, best of 5 and of all (by PA-MPJPE)",
              f"{'':<{name_w + 9}}" + "".join(f"{s:>15}" for s in names),
              f"{'truth':<{name_w + 9}}" + "".join(f"{first['truth'][s]:>15.0f}" for s in names)]
     for name, summary in results.items():
-        for which in ("top1", "best_of_all") if summary["k"] > 1 else ("top1",):
-            label = f"{name} [{which.replace('_of_all', '-k')}]"
+        choices = (("top1", "top1"), ("best_of_5", "best5"), ("best_of_all", "best-k")) if summary["k"] > 1 else (
+            ("top1", "top1"),)
+        for which, short in choices:
+            if which not in summary["segments_mm"]:
+                continue
+            label = f"{name} [{short}]"
             lines.append(f"{label:<{name_w + 9}}" + "".join(f"{summary['segments_mm'][which][s]:>15.0f}"
                                                             for s in names))
     return lines

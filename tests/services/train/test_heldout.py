@@ -48,6 +48,7 @@ def test_known_answers_a_pose_itself_a_similar_copy_and_a_shift(tiny):
     assert r["copy"]["pa_mpjpe"]["top1"]["all"] == pytest.approx(0.0, abs=1e-4)
     assert r["copy"]["mpjpe_pelvis"]["top1"]["all"] > 50
     assert r["shifted"]["mpjpe_torso"]["top1"]["all"] == pytest.approx(10.0)
+    assert r["copy"]["pa_mpjpe_13_top1"] == pytest.approx(0.0, abs=1e-4)
     assert r["shifted"]["mpjpe_pelvis"]["top1"]["all"] == pytest.approx(0.0, abs=1e-6)
     assert r["shifted"]["pose_2d_px"] == pytest.approx(np.sqrt(2.0)) and r["self"]["pose_2d_px"] == 0.0
     paired = report["paired"]["shifted"]
@@ -117,6 +118,8 @@ def test_the_eval_step_on_the_tiny_shard_gives_the_figures_worked_out_by_hand(ti
                                                                         abs=1e-3)
     pa_all = np.array([[pa_mpjpe(a, g, ALL_14) for a in hyps] for hyps, g in zip(answers, gt)])
     assert onnx["pa_mpjpe"]["top1"]["all"] == pytest.approx(pa_all[:, 0].mean(), abs=1e-3)
+    pa_13 = np.mean([pa_mpjpe(a[0], g, [j for j in ALL_14 if j != JOINT_INDEX["neck"]]) for a, g in zip(answers, gt)])
+    assert onnx["pa_mpjpe_13_top1"] == pytest.approx(pa_13, abs=1e-3)
     assert onnx["pa_mpjpe"]["best_of_5"]["all"] == pytest.approx(pa_all[:, :5].min(1).mean(), abs=1e-3)
     assert onnx["pa_mpjpe"]["by_rank"] == pytest.approx(pa_all[:, :5].mean(0), abs=1e-3)
     assert onnx["pa_mpjpe"]["best_rank"] == pytest.approx((pa_all.argmin(1) + 1).mean())
