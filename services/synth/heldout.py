@@ -72,6 +72,8 @@ def build_heldout_shard(args: argparse.Namespace) -> dict:
     records the subject's library size, the pool's size and stats, and the
     included ids that the pool's annotation filters dropped.
     """
+    # The local runner's workers and sheets read these from the namespace: one view per pose, default sheet.
+    args = argparse.Namespace(**{**vars(args), "views_per_pose": 1, "contact_sheet": None, "mosaic_sheet": None})
     spec = job_spec(args)
     claim_output(args.out, spec)
     include = read_id_list(args.include_ids)
@@ -82,7 +84,6 @@ def build_heldout_shard(args: argparse.Namespace) -> dict:
     pool = pool_of_ids(args.images, include)
     index = build_index(pool)
     log.info("library: %d poses; pool: %d entries of %d included ids", len(library), len(index.pool), len(include))
-    args.views_per_pose = 1
     total = args.num_poses
     num_chunks = -(-total // args.shard_size)
     shards = [args.out / shard_name(c) for c in range(num_chunks)]
@@ -92,7 +93,6 @@ def build_heldout_shard(args: argparse.Namespace) -> dict:
               "pool_stats": pool.stats, "included_ids": len(include),
               "included_ids_in_pool": len({base_id(i) for i in pool.ids})}
     manifest = write_manifest(args.out, spec, counts, shards, code_version())
-    args.contact_sheet, args.mosaic_sheet = None, None
     write_sheets(args, index, shards, total)
     return manifest
 
