@@ -23,9 +23,9 @@ COMPOSE = REPO / "docker-compose.yml"
 SETTINGS = {"SYNTH_": "services.synth.config", "INFER_": "services.infer.config", "TRAIN_": "services.train.config"}
 HEALTHCHECKED = ("redis", "synth-api", "infer")
 #: Paths that must never reach a build context (``.dockerignore``): history, the venv, training output,
-#: the torch weights and the carried extend rounds, none of which any image needs.
+#: the torch weights, none of which any image needs.
 KEPT_OUT = (".git/HEAD", ".venv/bin/python", "var/recipes/x", "models/default/weights.pt",
-            "recipes/default/carry/extend-x/checkpoint.pt", "shared/__pycache__/camera.cpython-311.pyc")
+            "shared/__pycache__/camera.cpython-311.pyc")
 
 
 def load_compose(path: Path = COMPOSE) -> dict:
