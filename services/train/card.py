@@ -2,11 +2,19 @@
 
 The fields and their meaning are the contract in ``shared.modelcard``, which
 also validates a card against its graph (and is what infer reads).
+
+A card names no folder of the machine it was made on (``portable``): paths under
+the repository are written relative to it, and paths under the folder of the
+environment variable ``RECIPE_ROOT``, when it is set (a recipe's working root,
+``recipes.default.context``), as ``$RECIPE_ROOT/...``, so that its commands run
+as written from the repository (with ``RECIPE_ROOT`` exported).
 """
 
 from __future__ import annotations
 
 import datetime as dt
+import os
+import re
 from pathlib import Path
 
 from shared.camera import CROP_SIZE
@@ -16,10 +24,43 @@ from shared.skeleton import JOINTS
 from services.train.models import IMAGE_MEAN, IMAGE_STD, POSE_3D_RANGE_M
 
 
+#: The repository: paths under it are written relative to it.
+REPO = Path(__file__).resolve().parents[2]
+#: The environment variable that names a recipe's working root (written as ``$RECIPE_ROOT``).
+ROOT_VARIABLE = "RECIPE_ROOT"
+
+
+def path_names() -> dict[str, str]:
+    """{absolute folder: how a card writes it}, the longest first: ``$RECIPE_ROOT``'s folder when the
+    variable is set, and the repository as "" (relative)."""
+    names = {str(REPO): ""}
+    if os.environ.get(ROOT_VARIABLE):
+        names[str(Path(os.environ[ROOT_VARIABLE]).resolve())] = "$" + ROOT_VARIABLE
+    return dict(sorted(names.items(), key=lambda item: -len(item[0])))
+
+
+def portable(value: object, names: dict[str, str]) -> object:
+    """``value`` (JSON: dicts, lists, strings, numbers) with each absolute folder of ``names`` written as
+    its name: ``/repo/var/x`` -> ``var/x`` for {"/repo": ""}, ``/data/run/x`` -> ``$RECIPE_ROOT/x`` for
+    {"/data/run": "$RECIPE_ROOT"}; a folder on its own becomes its name, or "." for "". Only whole path
+    components match (``/repo2`` is not under ``/repo``)."""
+    if isinstance(value, dict):
+        return {k: portable(v, names) for k, v in value.items()}
+    if isinstance(value, list):
+        return [portable(v, names) for v in value]
+    if not isinstance(value, str):
+        return value
+    for folder, name in names.items():
+        start = r"(?<![^\s'\"=:])" + re.escape(folder)  # at the start of a word, an option's value or a source
+        value = re.sub(start + "/", name + "/" if name else "", value)
+        value = re.sub(start + r"(?=$|[\s'\"])", name or ".", value)
+    return value
+
+
 def build_card(ckpt: dict, onnx_path: Path, metrics: dict | None = None,
                model_id: str | None = None, created: dt.datetime | None = None, refine: bool = True,
                flip: bool = False, zoom: float = 1.0) -> dict:
-    """The card of ``onnx_path``, exported from the checkpoint dict ``ckpt``.
+    """The card of ``onnx_path``, exported from the checkpoint dict ``ckpt``, its paths ``portable``.
 
     T (``top_k``) is the contract's: min(50, K), or 1 for the regressor.
     ``metrics`` defaults to the checkpoint's last validation. ``refine``:
@@ -70,4 +111,4 @@ def build_card(ckpt: dict, onnx_path: Path, metrics: dict | None = None,
                         "weak-perspective scale; depths from the class") if refine else "the class mean"}
     if head == "regressor":
         card["regression"] = {"pose_3d": f"metres / {POSE_3D_RANGE_M}", "pose_2d": f"(u / {CROP_SIZE}) * 2 - 1"}
-    return card
+    return portable(card, path_names())
