@@ -1,4 +1,4 @@
-# Entry points (DESIGN.md): make setup | make test | make demo
+# Entry points (docs/design.md): make setup | make test | make demo
 SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv

@@ -4,7 +4,7 @@
     python benchmarks/crop_variants.py --model-dir models/default --lsp ../shared/data/lspet \\
         --include-ids recipes/default/val_ids.json
 
-Each held-out photo is cut out with the DESIGN box (1.4 x the joints'
+Each held-out photo is cut out with the normalisation box (1.4 x the joints'
 extent, 220 px, as ``services.train eval`` does), then warped about the
 crop's centre: zoomed by a scale s (s < 1 shrinks the person, black beyond
 the crop) and/or shifted by (dx, dy) px. The model's 2D pose of a variant is

@@ -4,7 +4,7 @@
     python benchmarks/flip_decodes.py --weights models/default/weights.pt --lsp ../shared/data/lspet \\
         --include-ids recipes/default/val_ids.json --zoom 1.0545
 
-Each held-out photo is cut out with the DESIGN box (``services.train eval``'s
+Each held-out photo is cut out with the normalisation box (``services.train eval``'s
 crop) and run through the network twice, as given and mirrored. The rows
 decode the two passes' 2D branch heatmaps in several ways (the served graph's
 own answers, with and without the flip, are two of them, from

@@ -9,7 +9,7 @@ loopback port (one worker) and stops it afterwards. Each client is a thread
 with its own keep-alive connection; each level of concurrency runs for
 --duration seconds after a short warm-up. It prints a table of latency
 percentiles (end to end, as the client sees them), requests per second and
-errors, then the same as one JSON line, with the DESIGN targets (p50 <= 15 ms at
+errors, then the same as one JSON line, with the targets of docs/design.md (p50 <= 15 ms at
 concurrency 1, >= 50 requests/s at concurrency 8, no errors) and whether they hold.
 """
 

@@ -6,7 +6,7 @@ For the default recipe's MoCap library and its 1,200 poses (recipes/default/conf
 it draws views as synthesis does (``--views`` of them per pose), rolls their cameras
 as training does (``services.train.data.draw_rolls``: none, or the recipe's roll),
 fits K classes as training does, and scores each held-out LSPET photo's annotated
-2D pose (recipes/default/val_ids.json, in the DESIGN box) against:
+2D pose (recipes/default/val_ids.json, in the normalisation box) against:
 
 - the nearest synthetic 2D pose of all (the floor of any method that answers a
   MoCap view), and
@@ -40,7 +40,7 @@ from shared.synthesis import select_poses  # noqa: E402
 
 
 def real_poses(lsp: Path, ids: set[str]) -> tuple[np.ndarray, np.ndarray]:
-    """The held-out photos' annotated 2D poses in their DESIGN box: ((N, 14, 2) px, (N, 14) bool)."""
+    """The held-out photos' annotated 2D poses in their normalisation box: ((N, 14, 2) px, (N, 14) bool)."""
     ann = read_lsp_annotations(lsp)
     poses, visible = [], []
     for pid, pose, vis in zip(ann.ids, ann.poses, ann.visible):

@@ -4,7 +4,7 @@
     python benchmarks/zoom_sweep.py --weights models/default/weights.pt --lsp ../shared/data/lspet \\
         --include-ids recipes/default/val_ids.json --zooms 1 1.009 1.03 1.05 1.1 1.15 1.2
 
-Each held-out photo is cut out with the DESIGN box (``services.train eval``'s
+Each held-out photo is cut out with the normalisation box (``services.train eval``'s
 crop) and answered by the weights' served graph (the hybrid's 2D branch with
 the test-time flip, in torch: ``export.check_parity`` holds the ONNX file
 to it) built with each zoom (``models.ExportGraph``): the network sees the crop's

@@ -64,7 +64,7 @@ def main() -> None:
         dst.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(DATA / "cmu" / rel, dst)
 
-    # Demo crops: validation people cut out with the DESIGN normalisation box,
+    # Demo crops: validation people cut out with the normalisation box (docs/design.md),
     # so that /estimate can take them as they are (pad=1).
     crops = OUT / "crops"
     crops.mkdir()

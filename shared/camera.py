@@ -12,7 +12,7 @@ Frames and units:
   normalisation box, so ``project_points(pose_3d, camera)`` reproduces the
   stored pose_2d directly.
 
-Views (DESIGN.md): azimuth uniform in [0, 360) degrees about the world up
+Views (docs/design.md): azimuth uniform in [0, 360) degrees about the world up
 axis, elevation uniform in [-45, 45] degrees (positive: camera above the
 person, looking down).
 
@@ -103,7 +103,7 @@ def project_points(points_3d: np.ndarray, camera: Camera) -> np.ndarray:
 
 
 def normalisation_box(pose_2d: np.ndarray, visible: np.ndarray | None = None) -> tuple[float, float, float]:
-    """The DESIGN normalisation box of one 2D pose.
+    """The normalisation box (docs/design.md) of one 2D pose.
 
     pose_2d: (14, 2) px; visible: (14,) bool or None (all). Returns
     (centre_x, centre_y, side) in px: a square centred on the bounding box of
@@ -185,7 +185,7 @@ def roll_view(pose_2d: np.ndarray, pose_3d: np.ndarray, roll_deg: float,
     px, to warp the image with).
 
     Exact for the pinhole camera: a roll turns the image about the principal
-    point, and since the DESIGN box is made from the joints alone, the
+    point, and since the normalisation box is made from the joints alone, the
     re-normalised result does not depend on the point the image is turned
     about; here it is the box centre.
     """

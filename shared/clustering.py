@@ -9,7 +9,7 @@ of the class.
 
 The k-means fit itself (k-means++ seeding, mini-batches for millions of
 poses) needs scikit-learn and so lives in ``services/train/classes.py``;
-DESIGN.md keeps scikit-learn out of ``shared/``. What is here is what both
+docs/design.md keeps scikit-learn out of ``shared/``. What is here is what both
 training and evaluation need: nearest-centre assignment, class means, and
 dropping the classes that end up empty.
 """

@@ -31,7 +31,7 @@ both must decode.
 EXIF orientation is ignored: the pixel frame is the stored pixel grid, the
 one the header describes, so that 2D answers index the pixels as stored.
 
-The letterbox (DESIGN "infer: POST /estimate"): the image is treated as the
+The letterbox (docs/design.md, "The REST contracts"): the image is treated as the
 normalisation box, so the crop is the square of side ``max(w, h) * pad``
 centred on ``(w / 2, h / 2)``, resized to 220 with black outside the image.
 That centre makes a 220x220 image with pad 1 map to the crop by the identity

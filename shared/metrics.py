@@ -1,6 +1,6 @@
 """Pose error metrics: MPJPE, PA-MPJPE, visibility-masked 2D error, groups, best-of-k, side swaps, profiles.
 
-Pure numpy, arrays in and arrays out. Conventions (DESIGN.md):
+Pure numpy, arrays in and arrays out. Conventions (docs/design.md):
 - 3D errors are in millimetres, 2D errors in pixels of the 220x220
   normalisation box.
 - Errors are averaged over ``skeleton.EVAL_JOINTS`` (the 13 joints the paper

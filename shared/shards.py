@@ -53,7 +53,7 @@ def code_version() -> str:
 
 
 def sample_label(pose_2d: np.ndarray, pose_3d: np.ndarray, visibility: np.ndarray, **fields: object) -> dict:
-    """The JSON label stored next to a sample's image (DESIGN.md), with ``fields`` after the poses.
+    """The JSON label stored next to a sample's image (docs/design.md), with ``fields`` after the poses.
 
     pose_2d: (14, 2) px, kept to 1e-4 px; pose_3d: (14, 3) mm, kept to 1e-3 mm;
     visibility: (14,) flags, stored as 0/1.

@@ -9,7 +9,7 @@ Reading a source is two separable steps:
    images once (``decode_images``, a thread pool over ``cv2.imread``) and
    builds the ``Pool``, mirrored by default.
 
-Conventions (DESIGN.md): poses are (.., 14, 2) float32 px in the image frame,
+Conventions (docs/design.md): poses are (.., 14, 2) float32 px in the image frame,
 x right, y down; ``visible`` is False for occluded or unannotated joints. The
 coordinates of an invisible joint are whatever the annotation file holds
 (in LSPET 99% of them lie outside the image: there the flag mostly means "not

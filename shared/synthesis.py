@@ -61,7 +61,7 @@ class Sample:
     frame: int
 
     def label(self) -> dict:
-        """The JSON label stored next to the image in a shard (DESIGN.md)."""
+        """The JSON label stored next to the image in a shard (docs/design.md)."""
         return sample_label(self.pose_2d, self.pose_3d, self.visibility, camera=self.camera.to_dict(),
                             mocap={"id": self.mocap_id, "frame": int(self.frame)}, source_ids=list(self.source_ids))
 

@@ -51,7 +51,7 @@ UNITS = {"pose_3d": "mm, camera frame, torso-centred", "pose_2d": "px, input ima
 MAX_PAD = 10.0
 
 
-# --- answer schemas (field order is the DESIGN order) ---------------------------------
+# --- answer schemas (field order is the order of docs/design.md) ---------------------------------
 
 Point3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Point2 = Annotated[list[float], Field(min_length=2, max_length=2)]
@@ -139,7 +139,7 @@ EXAMPLE_ESTIMATE: dict[str, Any] = {
 
 
 def estimate_body(estimate: Estimate, card: dict, total_ms: float) -> dict[str, Any]:
-    """The DESIGN answer of one estimate (3D rounded to 0.001 mm, 2D to 0.001 px)."""
+    """The answer (docs/design.md) of one estimate (3D rounded to 0.001 mm, 2D to 0.001 px)."""
     poses_3d = estimate.poses_3d.astype(float).round(3).tolist()
     poses_2d = estimate.poses_2d.round(3).tolist()
     hypotheses = [

@@ -7,7 +7,7 @@ every (DDP rank, DataLoader worker) pair its own shards, shuffles samples in a
 bounded buffer, decodes the JPEG, reads the label and, for training,
 augments.
 
-Choices where the paper is silent (written down here, as DESIGN.md asks):
+Choices where the paper is silent (written down here, as docs/design.md asks):
 - **Train/validation split** by MoCap pose: a sample is in validation when a
   hash of its ``mocap`` id and frame falls below ``val_fraction``. All views of
   one 3D pose are thus on the same side, so validation never sees a training

@@ -9,7 +9,7 @@ hypothesis and for the best-of-k oracle: per sample, the hypothesis among
 the first k with the smallest error of that metric.
 
 Data: the samples of a split of some shards, or a real image set in LSP
-format, cropped with the DESIGN normalisation box of its ground-truth 2D
+format, cropped with the normalisation box (docs/design.md) of its ground-truth 2D
 pose (so the crop is the box the model was trained on, and the ground truth
 maps into the same 220 frame as the prediction).
 

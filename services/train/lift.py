@@ -4,7 +4,7 @@
         [--exclude-ids JSON] [--shard-size N] [--fix-sides MODEL_DIR [--fix-sides-px PX]]
 
 Each annotated person of the image sources (LSP, COCO, MPII formats; not
-mirrored, since training flips) is cut out with the DESIGN normalisation box
+mirrored, since training flips) is cut out with the normalisation box (docs/design.md)
 of its annotation, the crop evaluation uses (``evaluate.crop_pool_entry``),
 and labelled with the pose class whose mean 2D pose fits the annotation best
 (``clustering.assign_classes_2d``): the sample's 3D pose is that class's mean

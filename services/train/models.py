@@ -88,7 +88,7 @@ and a right ankle say, the other's vote decides, where averaging the two
 answers would land between them (the same weights on the held-out LSPET
 photos: 23.25 -> 22.96 px, the head, feet and hands gaining most).
 ``zoom`` > 1 runs the network on the crop's centre enlarged that many times
-(``zoom_centre``: the DESIGN box made tighter, 1.4 / zoom times the joints'
+(``zoom_centre``: the normalisation box made tighter, 1.4 / zoom times the joints'
 extent) and maps the answered 2D pose back into the crop (``unzoom``): a
 slightly larger person, at no extra network compute (session 39, the same
 weights on the held-out LSPET photos: 21.49 -> 21.11 px at 1.055; docs/accuracy.md,

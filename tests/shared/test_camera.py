@@ -39,7 +39,7 @@ def test_view_pose_round_trip_and_box():
     assert pose_3d.shape == (14, 3) and pose_2d.shape == (14, 2)
     assert np.allclose(torso_centre(pose_3d), 0.0, atol=1e-9)
     assert np.abs(cam.project_points(pose_3d, cam.Camera.from_dict(c.to_dict())) - pose_2d).max() < 1e-9
-    # The DESIGN box: the joints' bounding box is centred, its longer side is 220 / 1.4.
+    # The normalisation box: the joints' bounding box is centred, its longer side is 220 / 1.4.
     lo, hi = pose_2d.min(0), pose_2d.max(0)
     assert np.allclose((lo + hi) / 2, 110.0)
     assert np.max(hi - lo) == pytest.approx(220 / 1.4)

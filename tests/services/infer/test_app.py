@@ -1,4 +1,4 @@
-"""The DESIGN contract of POST /estimate (and the other routes) over real HTTP.
+"""The contract (docs/design.md) of POST /estimate (and the other routes) over real HTTP.
 
 The server runs the fixture model (tests/fixtures/infer/make_model.py), whose
 answer can be computed by hand: class scores are a softmax of a linear map of

@@ -1,4 +1,4 @@
-"""Bad input to POST /estimate: each answer is problem+json with the DESIGN status, never a 500,
+"""Bad input to POST /estimate: each answer is problem+json with the status of docs/design.md, never a 500,
 and the server keeps serving (every refusal is followed by a good request)."""
 
 from __future__ import annotations

@@ -52,7 +52,7 @@ def read_samples(folder: Path, shard_names: list[str]) -> list[tuple[str, bytes,
 
 
 def check_sample(jpeg: bytes, label: dict) -> None:
-    """One sample has a 220x220 image and a label with the DESIGN shapes."""
+    """One sample has a 220x220 image and a label with the shapes of docs/design.md."""
     assert decode_jpeg(jpeg).shape == (CROP_SIZE, CROP_SIZE, 3)
     assert len(label["pose_2d"]) == NUM_JOINTS and all(len(p) == 2 for p in label["pose_2d"])
     assert len(label["pose_3d"]) == NUM_JOINTS and all(len(p) == 3 for p in label["pose_3d"])
