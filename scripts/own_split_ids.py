@@ -4,7 +4,7 @@
 
 A run trained on lifted photos (``services.train lift``) holds out the samples whose key hashes
 under ``val_fraction`` (``services.train.data.in_split``; the keys count the usable pool photos in
-file order, so the same photos every round while the pool stays the same). Those photos are real,
+file order, so the same photos in every run while the pool stays the same). Those photos are real,
 never trained on as crops (the synthesis may still paste their patches into mosaics), and not the
 held-out ones of recipes/default/val_ids.json: a second set of real photos to check a choice made on
 the held-out ones (``benchmarks/flip_decodes.py --include-ids``).

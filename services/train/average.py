@@ -3,13 +3,13 @@
 Runs in one lineage (a run fine-tuned from another, the next from it, ...) end in points of one basin
 of the loss, and the mean of such points tends to lie lower in it than the points themselves (the end
 points of the cycles of a cyclical learning rate, averaged: stochastic weight averaging, Izmailov et
-al. 2018). The shipped model's ``extend`` rounds are such cycles: each starts from the last with a
+al. 2018). The recipe's ``extend`` steps are such cycles: each starts from the last with a
 new warm-up and cosine, on the same pose classes.
 
 Only networks that are one network can be averaged: the same architecture, head, K, grown parts and
 tensors, and the same pose classes (the classifier's row k must mean class k in every run). The
 BatchNorm statistics are averaged like the weights (they are not re-estimated on the training
-images: that was no better on the held-out photos in session 30).
+images: that was no better on the held-out photos, docs/training.md).
 """
 
 from __future__ import annotations

@@ -90,10 +90,9 @@ photos: 23.25 -> 22.96 px, the head, feet and hands gaining most).
 ``zoom`` > 1 runs the network on the crop's centre enlarged that many times
 (``zoom_centre``: the normalisation box made tighter, 1.4 / zoom times the joints'
 extent) and maps the answered 2D pose back into the crop (``unzoom``): a
-slightly larger person, at no extra network compute (session 39, the same
-weights on the held-out LSPET photos: 21.49 -> 21.11 px at 1.055; docs/accuracy.md,
-"Test-time zoom"; a blur of the crop instead gained nothing in session 40, so
-the gain is one of scale, not of the resample's softness). The class means answer as they are: they live in the
+slightly larger person, at no extra network compute (the same weights on the
+held-out LSPET photos: 21.49 -> 21.11 px at 1.055; docs/training.md, "Test-time
+zoom"; a blur of the crop instead gained nothing, so the gain is one of scale, not of the resample's softness). The class means answer as they are: they live in the
 pose's own box, the crop.
 """
 
