@@ -60,7 +60,7 @@ def test_absolute_source_path_is_refused(offline_api, where):
 
 
 def test_absolute_output_is_refused(offline_api):
-    body = assert_problem(post(offline_api, fixture_spec(output="/tmp/out")), 422, "validation-error")
+    body = assert_problem(post(offline_api, fixture_spec(output="/srv/out")), 422, "validation-error")
     assert body["errors"][0]["loc"] == ["body", "output"]
 
 
