@@ -1,3 +1,3 @@
-"""The recipe tests train on the train tests' toy shard set, and start from its trained toy run."""
+"""The recipe tests train on the train tests' toy shard set."""
 
-from tests.services.train.conftest import toy_shards, trained_run  # noqa: F401 (fixtures)
+from tests.services.train.conftest import toy_shards  # noqa: F401 (fixture)

@@ -61,11 +61,9 @@ def made(tmp_path_factory):
     """``all`` over a root outside the repository: (root, config, model folder)."""
     folder = tmp_path_factory.mktemp("recipe")
     config, root, model_dir = toy_config(folder), folder / "root", folder / "models" / "default"
-    before = os.environ.get("RECIPE_ROOT")
-    try:
+    with pytest.MonkeyPatch.context() as env:  # the recipe names its root for the cards it writes
+        env.setenv("RECIPE_ROOT", str(root))
         assert run_recipe("all", root, config, model_dir) == 0
-    finally:  # the recipe names its root for the cards it writes
-        os.environ.pop("RECIPE_ROOT", None) if before is None else os.environ.update(RECIPE_ROOT=before)
     return root, config, model_dir
 
 
@@ -121,6 +119,7 @@ def test_a_fit_stopped_by_sigterm_resumes_from_the_outside_root_to_the_uninterru
                                                                                               monkeypatch):
     shards, config, model_dir = made[0] / "shards", made[1], made[2]
     cut, whole = tmp_path / "cut", tmp_path / "whole"
+    monkeypatch.setenv("RECIPE_ROOT", str(cut))  # given back after the test (the recipe sets it)
     for root in (cut, whole):
         shutil.copytree(shards, root / "shards")
     mtimes = {p.name: p.stat().st_mtime_ns for p in (cut / "shards").glob("shard-*.tar")}
