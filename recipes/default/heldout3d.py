@@ -1,8 +1,8 @@
 """The recipe's held-out-subject 3D step: rebuild the shard, prove it is held out, measure the model on it.
 
-    python -m recipes.default.heldout3d [--root DIR] [--model DIR]
+    python -m recipes.default.recipe heldout3d [--root DIR] [--model-dir DIR]
 
-Config ``heldout3d``: the subject (``FORMAT:REL`` under config ``data``, e.g.
+Config ``heldout3d``: the subject (``FORMAT:REL`` under the recipe's DATA, e.g.
 ``h36m:h36m/S9.npz``), and the shard's ``num_poses``, ``seed`` and
 ``shard_size``. The step
 1. rebuilds the shard in ROOT/heldout3d (``services.synth.heldout``: the
@@ -23,79 +23,48 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
-import sys
 from pathlib import Path
 
-from services.synth import heldout as synth_heldout
+from recipes.default.context import Recipe
+from services.synth.heldout import build_heldout_shard
 from services.train.heldout import check_held_out, read_heldout_labels, run_heldout_eval
 from shared.errors import InvalidInputError
-from services.common.cli import source_arg
 from shared.sources import read_id_list
 
-REPO = Path(__file__).resolve().parents[2]
-CONFIG = Path(__file__).resolve().parent / "config.json"
-MODEL_DIR = REPO / "models" / "default"
 #: The training data folders under ROOT that the leak check reads.
 TRAINING_FOLDERS = ("shards", "lifted")
 
 
-def sources(cfg: dict, specs: list[str]) -> list[tuple[str, Path]]:
-    """``FORMAT:REL`` specs of the config -> (format, path under config ``data``)."""
-    data = (REPO / cfg["data"]).resolve()
-    return [(fmt, data / rel) for fmt, rel in map(source_arg, specs)]
-
-
-def as_args(pairs: list[tuple[str, Path]]) -> list[str]:
-    return [f"{fmt}:{path}" for fmt, path in pairs]
-
-
-def build_shard(cfg: dict, root: Path) -> Path:
+def build_shard(recipe: Recipe) -> Path:
     """Step 1: the held-out shard in ROOT/heldout3d (kept when complete)."""
-    h, s = cfg["heldout3d"], cfg["synthesis"]
-    argv = ["--mocap", *as_args(sources(cfg, [h["subject"]])), "--images", *as_args(sources(cfg, s["images"])),
-            "--include-ids", str(REPO / s["exclude_ids"]), "--num-poses", str(h["num_poses"]),
-            "--seed", str(h["seed"]), "--shard-size", str(h["shard_size"]), "--out", str(root / "heldout3d")]
-    print("+", shlex.join(["python", "-m", "services.synth.heldout", *argv]), flush=True)
-    if synth_heldout.main(argv):
-        raise SystemExit(2)
-    return root / "heldout3d"
+    h, s = recipe.cfg["heldout3d"], recipe.cfg["synthesis"]
+    out = recipe.root / "heldout3d"
+    build_heldout_shard(argparse.Namespace(
+        mocap=recipe.sources([h["subject"]]), images=recipe.sources(s["images"]), include_ids=recipe.held_out_ids,
+        num_poses=h["num_poses"], seed=h["seed"], shard_size=h["shard_size"], workers=1, out=out))
+    return out
 
 
-def check(cfg: dict, root: Path, shard: Path) -> dict[str, int]:
+def check(recipe: Recipe, shard: Path) -> dict[str, int]:
     """Step 2: SystemExit naming the leak when the subject's poses or the shard's photos are in training."""
-    training = [root / name for name in TRAINING_FOLDERS if (root / name).is_dir()]
+    cfg = recipe.cfg
+    training = [recipe.root / name for name in TRAINING_FOLDERS if (recipe.root / name).is_dir()]
     try:
-        counts = check_held_out(read_heldout_labels(shard), sources(cfg, [cfg["heldout3d"]["subject"]])[0],
-                                sources(cfg, cfg["synthesis"]["mocap"]), training,
-                                read_id_list(REPO / cfg["synthesis"]["exclude_ids"]))
+        counts = check_held_out(read_heldout_labels(shard), recipe.sources([cfg["heldout3d"]["subject"]])[0],
+                                recipe.sources(cfg["synthesis"]["mocap"]), training,
+                                read_id_list(recipe.held_out_ids))
     except InvalidInputError as e:
         raise SystemExit(f"error: the held-out subject is not held out: {e}") from None
-    print(f"held out: {json.dumps(counts)} (training folders checked: {[str(t) for t in training]})", flush=True)
+    print(f"held out: {json.dumps(counts)} (training folders checked: {[t.name for t in training]})", flush=True)
     return counts
 
 
-def heldout3d(cfg: dict, root: Path, model: Path = MODEL_DIR) -> dict:
-    """The step: build, check, measure; returns the report (also in ROOT/eval_heldout3d.json)."""
-    shard = build_shard(cfg, root)
-    check(cfg, root, shard)
-    upright = sources(cfg, cfg["synthesis"]["mocap"])
-    out = root / "eval_heldout3d.json"
-    print("+", shlex.join(["python", "-m", "services.train", "eval", "--model", str(model), "--heldout-3d",
-                           str(shard), "--upright-mocap", *as_args(upright), "--heldout-3d-out", str(out)]),
-          flush=True)
-    report = run_heldout_eval(shard, model_dir=model, upright_mocap=upright, out=out)
+def heldout3d_step(recipe: Recipe) -> dict:
+    """The step: build, check, measure the model folder; returns the report (also in ROOT/eval_heldout3d.json)."""
+    shard = build_shard(recipe)
+    check(recipe, shard)
+    report = run_heldout_eval(shard, model_dir=recipe.model_dir,
+                              upright_mocap=recipe.sources(recipe.cfg["synthesis"]["mocap"]),
+                              out=recipe.root / "eval_heldout3d.json")
     print(report["table"], flush=True)
     return report
-
-
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--root", type=Path, default=REPO / "var" / "recipes" / "default")
-    parser.add_argument("--model", type=Path, default=MODEL_DIR, help="the model folder to measure")
-    args = parser.parse_args(argv)
-    heldout3d(json.loads(CONFIG.read_text()), args.root.resolve(), args.model)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -17,7 +17,7 @@ from shared.metrics import pa_mpjpe
 from shared.pose3d import ALIGNMENTS
 from shared.shards import decode_jpeg, iter_shard, list_shards
 from shared.skeleton import JOINT_INDEX, torso_centre
-from tests.fixtures.infer.make_model import MEAN, STD, build_model_dir, make_params
+from scripts.fixture_model import MEAN, STD, build_model_dir, make_params
 from tests.services.synth.heldout_support import (INCLUDED_IDS, LSP_FIXTURE, STANDING, build_tiny_heldout,
                                                   write_h36m_subject)
 
