@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from shared.modelcard import CARD_NAME, WEIGHTS_NAME
-from services.train.fit import CHECKPOINT_NAME, checkpoint_parts, load_checkpoint
+from services.train.checkpoint import CHECKPOINT_NAME, checkpoint_parts, load_checkpoint
 
 from recipes.default.context import Recipe, repo_commit
 from recipes.default.stages import average, eval_real, export, fit_run, lift_photos, real_errors, set_reproduce, synth

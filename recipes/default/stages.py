@@ -18,9 +18,11 @@ from shared.shards import write_json_atomic
 from services.synth.local import run as synthesize_job
 from services.train.average import average_checkpoints
 from services.train.config import Settings
-from services.train.evaluate import read_metrics, run_eval
+from services.train.checkpoint import CHECKPOINT_NAME, load_checkpoint, resume_settings, save_atomic, settings_changes
+from services.train.evaluate import run_eval
+from services.train.evaluation import read_metrics
 from services.train.export import export_model
-from services.train.fit import CHECKPOINT_NAME, fit, load_checkpoint, resume_settings, save_atomic, settings_changes
+from services.train.fit import fit
 from services.train.lift import lift
 
 from recipes.default.context import Recipe

@@ -123,6 +123,30 @@ def main(argv: list[str] | None = None) -> int:
 STOPPED_EXIT = 128 + signal.SIGTERM
 
 
+def _run_eval(args: dict) -> int:
+    """``eval``: the held-out-subject 3D table (``--heldout-3d``), then the 2D table where 2D data is named."""
+    from services.train.evaluate import run_eval
+
+    defaults = Settings()
+    if args["heldout_3d"] is not None:
+        from services.train.fit import resolve_device
+
+        print(run_heldout_from_args(args, str(resolve_device(args.get("device", defaults.device))))["table"])
+        if "shards" not in args and args["lsp"] is None:
+            return 0
+    report = run_eval(
+        model_dir=args["model"], checkpoint=args["checkpoint"], baseline=args["baseline"],
+        shards=args.get("shards", defaults.shards), split=args["split"], baseline_shards=args["baseline_shards"],
+        val_fraction=args.get("val_fraction", defaults.val_fraction), lsp=args["lsp"],
+        include_ids=args["include_ids"], exclude_ids=args["exclude_ids"], out=args["out"],
+        batch_size=args.get("eval_batch_size", defaults.eval_batch_size),
+        k=args.get("oracle_k", defaults.oracle_k),
+        device=args.get("device", defaults.device), mediapipe=args["mediapipe"])
+    print(report["table"])
+    print(json.dumps(report["results"]))
+    return 0
+
+
 def _run(name: str, args: dict, command: str) -> int:
     if name == "fit":
         from services.train.checkpoint import resume_settings
@@ -141,26 +165,7 @@ def _run(name: str, args: dict, command: str) -> int:
             return STOPPED_EXIT
         return 0
     if name == "eval":
-        from services.train.evaluate import run_eval
-
-        defaults = Settings()
-        if args["heldout_3d"] is not None:
-            from services.train.fit import resolve_device
-
-            print(run_heldout_from_args(args, str(resolve_device(args.get("device", defaults.device))))["table"])
-            if "shards" not in args and args["lsp"] is None:
-                return 0
-        report = run_eval(
-            model_dir=args["model"], checkpoint=args["checkpoint"], baseline=args["baseline"],
-            shards=args.get("shards", defaults.shards), split=args["split"], baseline_shards=args["baseline_shards"],
-            val_fraction=args.get("val_fraction", defaults.val_fraction), lsp=args["lsp"],
-            include_ids=args["include_ids"], exclude_ids=args["exclude_ids"], out=args["out"],
-            batch_size=args.get("eval_batch_size", defaults.eval_batch_size),
-            k=args.get("oracle_k", defaults.oracle_k),
-            device=args.get("device", defaults.device), mediapipe=args["mediapipe"])
-        print(report["table"])
-        print(json.dumps(report["results"]))
-        return 0
+        return _run_eval(args)
     if name == "lift":
         from services.train.lift import lift
 

@@ -21,7 +21,7 @@ from recipes.default.stages import STOPPED_EXIT, fit_run
 from services.train import fit as fit_module
 from services.train.config import Settings
 from services.train.fit import load_checkpoint
-from shared.modelcard import load_model_card
+from services.common.onnx_model import load_model_card
 
 SAMPLE = REPO / "data" / "sample"
 #: The held-out photos of the toy recipe: ten of the sample's LSPET photos.
