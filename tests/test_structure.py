@@ -20,7 +20,7 @@ from tests.support import REPO
 #: The product's top-level packages (every module under them is checked).
 PRODUCT = ("services", "shared", "benchmarks", "scripts", "recipes")
 #: The packages the size limits hold for.
-SIZED = ("services", "shared", "benchmarks", "scripts")
+SIZED = ("services", "shared", "benchmarks", "scripts", "recipes")
 MAX_FUNCTION_LINES = 60
 MAX_FILE_LINES = 400
 
