@@ -5,7 +5,8 @@ from services.train import card
 
 def test_portable_writes_the_named_folders_by_their_names_and_leaves_the_rest():
     names = {"/data/run": "$RECIPE_ROOT", "/repo": ""}
-    got = card.portable({"command": "python -m services.train fit --run-dir /repo/var/x --shards /data/run/l /data/run/s",
+    command = "python -m services.train fit --run-dir /repo/var/x --shards /data/run/l /data/run/s"
+    got = card.portable({"command": command,
                          "paths": ["/repo", "/repo2/x", "/other/repo/y", "lsp:/repo/data/lspet", "'/data/run'"],
                          "steps": 3, "none": None}, names)
     assert got == {"command": "python -m services.train fit --run-dir var/x --shards $RECIPE_ROOT/l $RECIPE_ROOT/s",
