@@ -315,24 +315,56 @@ def search(index: PoolIndex, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
     matches = np.empty(NUM_JOINTS, np.int64)
     transforms = np.empty((NUM_JOINTS, 2, 3))
     costs = np.empty(NUM_JOINTS)
+    finalists = []
     for j, i in enumerate(neighbours):
         table = index.pairs[j, i]
         if len(table.candidates) == 0:
             raise EmptyPoolError(f"no pool entry shows both {JOINTS[j]} and {JOINTS[i]}", joint=JOINTS[j])
-        wp = weights_p[j]
         penalty = OCCLUSION_PENALTY_PX / abs(zp[i] - zp[j])
         screened = np.empty(len(table.candidates), np.float32)
         _screen_costs(table.canon_x, table.canon_y, table.weights,
                       screen_x[j], screen_y[j], screen_w[j], np.float32(penalty), screened)
         best = float(screened.min())
-        finalists = np.flatnonzero(screened <= best + _screen_tolerance(canon_all[j], best, penalty))
-        entries = table.candidates[finalists]
-        exact = _joint_costs(zp, i, wp, pool_poses[entries], index.pool.visible[entries], j)
-        winner = int(np.argmin(exact))  # finalists ascend, so ties keep the lowest index
+        finalists.append(table.candidates[np.flatnonzero(
+            screened <= best + _screen_tolerance(canon_all[j], best, penalty))])  # ascending pool indices
+    joints = np.repeat(np.arange(NUM_JOINTS), [len(f) for f in finalists])
+    entries = np.concatenate(finalists)
+    exact = _joint_costs_rows(zp, np.asarray(neighbours), weights_p, pool_poses[entries],
+                              index.pool.visible[entries], joints)
+    first = 0
+    for j, i in enumerate(neighbours):
+        last = first + len(finalists[j])
+        winner = first + int(np.argmin(exact[first:last]))  # finalists ascend, so ties keep the lowest index
         matches[j], costs[j] = entries[winner], exact[winner]
         q = pool_poses[matches[j]]
         transforms[j] = similarity_affine(q[j], q[i], p[j], p[i])
+        first = last
     return matches, transforms, costs
+
+
+def _joint_costs_rows(zp: np.ndarray, neighbours: np.ndarray, weights_p: np.ndarray, q: np.ndarray,
+                      q_visible: np.ndarray, joints: np.ndarray) -> np.ndarray:
+    """``_joint_costs`` for rows of different joints in one batch.
+
+    zp: (14,) complex query; neighbours: (14,) its i per joint; weights_p:
+    (14, 14) its weights per joint; q: (M, 14, 2) px; q_visible: (M, 14);
+    joints: (M,) the joint j of each row. Returns (M,) px with the same bits
+    as ``_joint_costs`` row by row: the same element-wise operations in the
+    same order, with j, i and the query weights gathered per row.
+    """
+    rows = np.arange(len(joints))
+    others = neighbours[joints]
+    zq = _as_complex(q)
+    q_visible = np.asarray(q_visible, bool)
+    zq_j = zq[rows, joints][:, None]
+    scale = (zp[others] - zp[joints]) / (zq[rows, others] - zq[rows, joints])
+    aligned = zp[joints][:, None] + (zq - zq_j) * scale[:, None]
+    keep = q_visible & (np.arange(NUM_JOINTS) != joints[:, None])
+    wp = weights_p[joints]
+    terms = (wp + _normalised_inverse(np.abs(zq - zq_j), keep)) * np.abs(zp - aligned)
+    terms = np.where(q_visible, terms, wp * OCCLUSION_PENALTY_PX)
+    terms[rows, joints] = 0.0
+    return _sum_joints(terms)
 
 
 def search_brute_force(pool: Pool, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from shared.camera import apply_affine
 from shared.errors import EmptyPoolError, InvalidInputError, ShapeError
@@ -199,3 +201,27 @@ def test_joint_without_any_candidate_raises_empty_pool():
     pool.visible[:, JOINT_INDEX["head_top"]] = False
     with pytest.raises(EmptyPoolError, match="head_top"):
         search(build_index(pool), make_query(0))
+
+
+@settings(max_examples=25, deadline=None)
+@given(n=st.integers(1, 60), seed=st.integers(0, 2**31 - 1), occlusion=st.floats(0.0, 0.5),
+       jitter=st.floats(0.0, 40.0), duplicates=st.integers(0, 5))
+def test_search_equals_brute_force_on_random_pools(n, seed, occlusion, jitter, duplicates):
+    """Property: on any pool (random size, occlusion, spread, exact duplicate
+    entries) the search returns the brute-force matches, transforms and costs
+    bit for bit."""
+    base = make_pool(n, seed=seed, occlusion=occlusion, jitter=jitter)
+    rng = np.random.default_rng(seed)
+    copy = rng.integers(0, n, duplicates)
+    pool = Pool(np.concatenate([base.poses, base.poses[copy]]), np.concatenate([base.visible, base.visible[copy]]),
+                np.zeros(n + duplicates, np.int64), np.zeros(n + duplicates, bool), [],
+                [f"e{k}" for k in range(n + duplicates)])
+    p = make_query(seed % 1000)
+    try:
+        slow = search_brute_force(pool, p)
+    except EmptyPoolError:
+        with pytest.raises(EmptyPoolError):
+            search(build_index(pool), p)
+        return
+    for a, b in zip(search(build_index(pool), p), slow):
+        np.testing.assert_array_equal(a, b)
