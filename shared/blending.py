@@ -113,6 +113,16 @@ def blend_weights(index: np.ndarray, radius: np.ndarray, num_images: int) -> np.
     return (counts / area[:, None]).astype(np.float32).T.reshape(num_images, h, w)
 
 
+def blend_images_reference(images: np.ndarray, index: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """``blend_images`` by numpy: the weights of ``blend_weights`` times the
+    images, summed over the index values, rounded half up. (n, H, W, C)
+    uint8, (H, W) int, (H, W) int -> (H, W, C) uint8. Slow: for tests."""
+    counts, area = window_counts(index, radius, np.arange(len(images)))
+    total = np.einsum("hwn,nhwc->hwc", counts.reshape(*index.shape, -1).astype(np.float64),
+                      images.astype(np.float64))
+    return (total / area.reshape(index.shape)[..., None] + 0.5).astype(np.uint8)
+
+
 def blend_images(images: np.ndarray, index: np.ndarray, radius: np.ndarray) -> np.ndarray:
     """M[u, v] = sum_j w_j[u, v] images[j, u, v] with the window weights.
 
@@ -120,22 +130,49 @@ def blend_images(images: np.ndarray, index: np.ndarray, radius: np.ndarray) -> n
     int. Only the images that the index uses are read. Returns (H, W, C)
     uint8, rounded half up.
 
-    Same integral images as ``blend_weights`` (one per index value present),
-    but the four look-ups per pixel and value and the weighted sum run fused
-    in one compiled pass, without (H*W, n) temporaries.
+    Same integral images as ``blend_weights`` (one per index value present,
+    all built in one compiled pass over the index map), but the four look-ups
+    per pixel and value and the weighted sum run fused in one compiled pass,
+    without (H*W, n) temporaries; a window with one label only copies the
+    pixel. The result is bit for bit ``blend_images_reference``.
     """
     n, h, w, c = images.shape
+    index = np.ascontiguousarray(index, np.int64)
     present = np.flatnonzero(np.bincount(index.ravel(), minlength=n))
-    onehot = np.equal(index[..., None], present).view(np.uint8)  # (H, W, L)
-    integral = cv2.integral(onehot, sdepth=cv2.CV_32S).reshape(h + 1, w + 1, len(present))
+    slots = np.full(n, -1, np.int64)
+    slots[present] = np.arange(len(present))
+    integral = np.empty((h + 1, w + 1, len(present)), np.int32)
+    _label_integral(index, slots, integral)
     out = np.empty((h, w, c), np.uint8)
-    _blend_pass(integral, np.ascontiguousarray(radius, np.int32), images, present, out)
+    _blend_pass(integral, np.ascontiguousarray(radius, np.int32), images, index, slots, present, out)
     return out
 
 
 @numba.njit(cache=True, nogil=True)
-def _blend_pass(integral, radius, images, labels, out):  # pragma: no cover - compiled
-    """out[v, u] = round(sum_s count_s(R(v, u)) * images[labels[s], v, u] / |R(v, u)|)."""
+def _label_integral(index, slots, integral):  # pragma: no cover - compiled
+    """integral[v, u, s] = number of pixels of index[:v, :u] equal to the
+    label in slot s (slots: label -> slot): the integral images of the
+    one-hot planes, all labels in one pass, as cv2.integral would give them."""
+    h, w = index.shape
+    row = np.zeros(integral.shape[2], np.int32)
+    integral[0, :, :] = 0
+    for v in range(h):
+        row[:] = 0
+        integral[v + 1, 0, :] = 0
+        for u in range(w):
+            row[slots[index[v, u]]] += 1
+            for s in range(row.shape[0]):
+                integral[v + 1, u + 1, s] = integral[v, u + 1, s] + row[s]
+
+
+@numba.njit(cache=True, nogil=True)
+def _blend_pass(integral, radius, images, index, slots, labels, out):  # pragma: no cover - compiled
+    """out[v, u] = round(sum_s count_s(R(v, u)) * images[labels[s], v, u] / |R(v, u)|).
+
+    A window that holds one label only (its count is the area) copies that
+    image's pixel, which is what the sum gives: (area * x) / area = x exactly
+    in float64, for integer x.
+    """
     h, w, channels = out.shape
     num_labels = labels.shape[0]
     acc = np.zeros(channels, np.float64)
@@ -144,6 +181,12 @@ def _blend_pass(integral, radius, images, labels, out):  # pragma: no cover - co
             r = radius[v, u]
             y0, y1 = max(v - r, 0), min(v + r, h - 1) + 1
             x0, x1 = max(u - r, 0), min(u + r, w - 1) + 1
+            area = (y1 - y0) * (x1 - x0)
+            own = slots[index[v, u]]
+            if integral[y1, x1, own] - integral[y0, x1, own] - integral[y1, x0, own] + integral[y0, x0, own] == area:
+                for ch in range(channels):
+                    out[v, u, ch] = images[index[v, u], v, u, ch]
+                continue
             acc[:] = 0.0
             for s in range(num_labels):
                 count = integral[y1, x1, s] - integral[y0, x1, s] - integral[y1, x0, s] + integral[y0, x0, s]
@@ -151,6 +194,5 @@ def _blend_pass(integral, radius, images, labels, out):  # pragma: no cover - co
                     j = labels[s]
                     for ch in range(channels):
                         acc[ch] += count * images[j, v, u, ch]
-            area = (y1 - y0) * (x1 - x0)
             for ch in range(channels):
                 out[v, u, ch] = np.uint8(acc[ch] / area + 0.5)

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
 from shared.blending import (
-    R_MAX_PX, R_MIN_PX, R_SLOPE, blend_images, blend_weights, skeleton_distance, window_counts, window_radius,
+    R_MAX_PX, R_MIN_PX, R_SLOPE, blend_images, blend_images_reference, blend_weights, skeleton_distance, window_counts, window_radius,
     window_support,
 )
 from shared.skeleton import LIMBS
@@ -110,3 +111,17 @@ def test_window_support_covers_every_pixel_whose_window_meets_the_mask():
     assert (x0, y0, x1, y1) == (20 - 4, 10 - 4, 23 + 4, 14 + 4)
     assert window_support(index == 5, 3) is None
     assert window_support(np.ones((5, 6), bool), 10) == (0, 0, 6, 5)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_blend_images_equals_the_reference_bit_for_bit(seed):
+    """The compiled pass (own integral images, one-label windows copied) gives
+    exactly the numpy reference on fixed random inputs: tolerance 0."""
+    rng = np.random.default_rng(seed)
+    h, w, n = 60, 70, 6
+    images = rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8)
+    # Blobs of labels, as an index map has, plus a label that never occurs.
+    index = (cv2.resize(rng.integers(0, n - 1, (6, 7)).astype(np.uint8), (w, h),
+                        interpolation=cv2.INTER_NEAREST)).astype(np.int64)
+    radius = window_radius(rng.uniform(0, 40, (h, w)))
+    np.testing.assert_array_equal(blend_images(images, index, radius), blend_images_reference(images, index, radius))
