@@ -1,20 +1,23 @@
 """Throughput of a real synthesis job with 1 and then 2 worker processes.
 
-    python benchmarks/synth_workers_bench.py                 # 400 images, shards of 50
-    python benchmarks/synth_workers_bench.py --images 800 --shard-size 100 --workers 1 2 4
+    python -m benchmarks.synth_workers_bench                 # 400 images, shards of 50
+    python -m benchmarks.synth_workers_bench --images 800 --shard-size 100 --workers 1 2 4
 
 For each worker count N: start N ``python -m services.synth.worker``
 processes on a fresh queue, run a warm-up job (so every worker has compiled
 its kernels and loaded the pool and library once, as a long-running worker
 has), then time one job of --images images from submit until its state is
 finished: that is the figure, in images per second. The sources are CMU walk
-BVH and LSPET (first --max-images images) from ../shared/data when it is
-there, else the tiny in-repo fixture (tests/fixtures/synth), and the script
-says which. Redis is SYNTH_REDIS_URL (default redis://127.0.0.1:6379/0);
+BVH and the whole LSPET pool (or its first --max-images images) from
+../shared/data when it is there, else the tiny in-repo fixture
+(tests/fixtures/synth), and the script says which. From the fastest run it
+also prints how long the paper-scale job (--paper-images, 2M: 12k poses x
+180 views, the paper's Table 3) would take on this machine. Redis is SYNTH_REDIS_URL (default redis://127.0.0.1:6379/0);
 the script uses its own queue name and short-lived keys, and flushes nothing.
 
 Prints a table, then one JSON line (the last line of the output):
-{"images": M, "data": "...", "cpus": C, "runs": [{"workers": N, "images_per_s": ...}, ...], ...}
+{"images": M, "data": "...", "cpus": C, "runs": [{"workers": N, "images_per_s": ...}, ...],
+ "paper_job_hours": ..., ...}
 """
 
 from __future__ import annotations
@@ -29,26 +32,26 @@ import time
 import uuid
 from pathlib import Path
 
+import redis
+
+from services.synth import jobs
+from services.synth.config import Settings
+from services.synth.schemas import SynthesisSpec
+
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # run as a script: make the repo's packages importable
-    sys.path.insert(0, str(REPO))
-
-import redis  # noqa: E402
-
-from services.synth import jobs  # noqa: E402
-from services.synth.config import Settings  # noqa: E402
-from services.synth.schemas import SynthesisSpec  # noqa: E402
 
 SHARED_DATA = REPO.parent / "shared" / "data"
 FIXTURE = REPO / "tests" / "fixtures" / "synth"
 
 
-def sources(max_images: int) -> tuple[Path, dict, str]:
+def sources(max_images: int | None) -> tuple[Path, dict, str]:
     """(data root, spec fields for the sources, label of the data used)."""
     if (SHARED_DATA / "lspet" / "joints.mat").is_file() and (SHARED_DATA / "cmu" / "walk").is_dir():
+        limit = {} if max_images is None else {"max_images": max_images}
+        which = "all of lspet" if max_images is None else f"lspet first {max_images}"
         return SHARED_DATA, {"mocap_sources": [{"format": "bvh", "path": "cmu/walk"}],
                              "image_sources": [{"format": "lsp", "path": "lspet"}],
-                             "max_images": max_images}, f"../shared/data (cmu/walk, lspet first {max_images})"
+                             **limit}, f"../shared/data (cmu/walk, {which})"
     return FIXTURE, {"mocap_sources": [{"format": "bvh", "path": "mocap/walk.bvh"}],
                      "image_sources": [{"format": "lsp", "path": "lsp"}]}, "in-repo fixture"
 
@@ -107,7 +110,10 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--views", type=int, default=10, help="views per pose")
     parser.add_argument("--shard-size", type=int, default=50)
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
-    parser.add_argument("--max-images", type=int, default=2000, help="2D pool images (real data only)")
+    parser.add_argument("--max-images", type=int, default=None,
+                        help="2D pool images (real data only; default: all of LSPET)")
+    parser.add_argument("--paper-images", type=int, default=12000 * 180,
+                        help="images of the paper-scale job to estimate (12k poses x 180 views)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--timeout", type=float, default=1800.0)
     args = parser.parse_args(argv)
@@ -124,9 +130,15 @@ def main(argv: list[str] | None = None) -> dict:
     for r in runs:
         print(f"{r['workers']:>7} {r['images']:>7} {r['wall_s']:>8.2f} {r['images_per_s']:>9.2f} "
               f"{r['images_per_s'] / base:>9.2f} {r['chunk_images_per_s']:>19.2f}")
+    fastest = max(runs, key=lambda r: r["images_per_s"])
+    hours = args.paper_images / fastest["images_per_s"] / 3600
+    print(f"paper-scale job: {args.paper_images:,} images at {fastest['images_per_s']:.1f} images/s "
+          f"({fastest['workers']} workers) -> {hours:.1f} h on this machine")
+    load = [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None
     summary = {"images": runs[0]["images"], "shard_size": args.shard_size, "data": label,
-               "cpus": os.cpu_count(), "runs": runs,
-               "speedup": {str(r["workers"]): round(r["images_per_s"] / base, 2) for r in runs}}
+               "cpus": os.cpu_count(), "load_1_5_15": load, "runs": runs,
+               "speedup": {str(r["workers"]): round(r["images_per_s"] / base, 2) for r in runs},
+               "paper_images": args.paper_images, "paper_job_hours": round(hours, 2)}
     print(json.dumps(summary))
     return summary
 

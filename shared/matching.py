@@ -312,6 +312,8 @@ def search(index: PoolIndex, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
     canon_all = (zp[None, :] - zp[:, None]) / (zp[neighbours] - zp)[:, None]  # [j, k] = c(p)_k for joint j
     screen_x, screen_y = canon_all.real.astype(np.float32), canon_all.imag.astype(np.float32)
     screen_w = weights_p.astype(np.float32)
+    # Term i is 0 up to rounding (c(q)_i = c(p)_i = 1): leave it out of the screen.
+    screen_w[np.arange(NUM_JOINTS), neighbours] = 0.0
     matches = np.empty(NUM_JOINTS, np.int64)
     transforms = np.empty((NUM_JOINTS, 2, 3))
     costs = np.empty(NUM_JOINTS)
