@@ -203,7 +203,7 @@ def machine() -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--pools", type=int, nargs="+", default=[18000, 80000], help="pool sizes N")
+    parser.add_argument("--pools", "--pool", type=int, nargs="+", default=[18000, 80000], help="pool sizes N")
     parser.add_argument("--images", type=int, default=200, help="timed images per pool")
     parser.add_argument("--naive-queries", type=int, default=6, help="queries timed for the naive reference")
     parser.add_argument("--warmup", type=int, default=5, help="untimed images first")
