@@ -14,8 +14,7 @@ stamp() {  # stamp FILE COMMAND...: run COMMAND, its output in FILE under a head
       echo "# commit $(git rev-parse --short=12 HEAD), $(date -u +%FT%TZ); CPU: ${cpu:-$(uname -m)}, $(nproc) cores"
       "$@"; } | tee "$out/$file"
 }
-OPENBLAS_NUM_THREADS=1 stamp synth_18000.txt "$PY" -m benchmarks.synth_bench --pool 18000 --images 300
-OPENBLAS_NUM_THREADS=1 stamp synth_80000.txt "$PY" -m benchmarks.synth_bench --pool 80000 --images 300
+OPENBLAS_NUM_THREADS=1 stamp synth_bench.txt "$PY" -m benchmarks.synth_bench --pools 18000 80000 --images 300
 OPENBLAS_NUM_THREADS=1 stamp synth_workers.txt "$PY" -m benchmarks.synth_workers_bench
 stamp train_speed.txt "$PY" -m benchmarks.train_bench --archs compact --steps 10 --batch-size 64 --num-classes 1000 \
     --precision fp32 bf16 --context-blocks 3 --backbone-blocks 2 --global-context 1 --refine-blocks 0 3
