@@ -1,5 +1,6 @@
 """Child processes for the demo, the benchmarks and the tests: free ports, a
-uvicorn app in a subprocess, and a clean stop. One copy, used by all three."""
+uvicorn app in a subprocess, a Redis server of one's own (to stall or restart
+by pid), and a clean stop. One copy, used by all three."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
+import redis
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -88,3 +90,47 @@ def uvicorn_server(app: str, env: dict[str, str] | None = None, ready_path: str 
                 raise RuntimeError(f"{app} did not answer {ready_path} within {timeout_s} s")
             time.sleep(0.1)
         yield base
+
+
+@contextmanager
+def redis_server(port: int | None = None, timeout_s: float = 10.0) -> Iterator[tuple[str, list[subprocess.Popen]]]:
+    """A non-persistent ``redis-server`` on a free loopback port; yields (URL, [process]).
+
+    The last process of the list is the live one, this one's child, so a test can SIGSTOP, SIGCONT or SIGKILL
+    it by pid, or restart it on the same port with ``restart_redis``.
+    """
+    port = port or free_port()
+    proc = _start_redis(port, timeout_s)
+    holder = [proc]
+    try:
+        yield f"redis://127.0.0.1:{port}", holder
+    finally:
+        for p in holder:
+            stop_process(p)
+
+
+def _start_redis(port: int, timeout_s: float) -> subprocess.Popen:
+    proc = subprocess.Popen(["redis-server", "--port", str(port), "--bind", "127.0.0.1", "--save", "",
+                             "--appendonly", "no"], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    conn = redis.Redis(port=port, socket_connect_timeout=0.5)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            conn.ping()
+            conn.close()
+            return proc
+        except redis.ConnectionError:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                stop_process(proc)
+                raise RuntimeError(f"redis-server did not start on port {port}") from None
+            time.sleep(0.05)
+
+
+def restart_redis(url: str, holder: list[subprocess.Popen]) -> subprocess.Popen:
+    """SIGKILL the Redis server of ``redis_server`` and start an empty one on the same port."""
+    old = holder[-1]
+    old.kill()
+    old.wait()
+    proc = _start_redis(int(url.rsplit(":", 1)[1]), 10.0)
+    holder.append(proc)
+    return proc

@@ -11,9 +11,10 @@ from pathlib import Path
 
 from rq import Worker
 
-from scripts.processes import free_port, stop_process, uvicorn_server
+from scripts.processes import free_port, redis_server, restart_redis, stop_process, uvicorn_server
 
-__all__ = ["FIXTURES", "REDIS_URL", "REPO", "SHARED_DATA", "burst", "free_port", "stop_process", "uvicorn_server"]
+__all__ = ["FIXTURES", "REDIS_URL", "REPO", "SHARED_DATA", "burst", "free_port", "redis_server", "restart_redis",
+           "stop_process", "uvicorn_server"]
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"

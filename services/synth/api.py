@@ -96,16 +96,20 @@ def get_synthesis(job_id: str, conn: RedisDep) -> JobStatus:
                response_model=JobStatus, dependencies=[Authorized], responses=problem_responses(401, 404, 409, 503),
                summary="Cancel a job: queued chunks are dropped, running chunks finish their shard")
 def cancel_synthesis(job_id: str, request: Request, settings: SettingsDep, conn: RedisDep) -> JobStatus:
-    status = jobs.cancel_job(conn, settings, job_id)
-    request.app.state.metrics.cancelled.inc()
+    status, cancelled_now = jobs.cancel_job(conn, settings, job_id)
+    if cancelled_now:
+        request.app.state.metrics.cancelled.inc()
     return status
 
 
-@router.get("/healthz", operation_id="healthz", summary="The process is up")
-def healthz() -> dict[str, str]:
+@router.head("/healthz", include_in_schema=False)
+@router.get("/healthz", operation_id="healthz",
+            summary="The process is up (answered on the event loop; Redis is not asked)")
+async def healthz() -> dict[str, str]:
     return {"status": "ok"}
 
 
+@router.head("/readyz", include_in_schema=False)
 @router.get("/readyz", operation_id="readyz", summary="Redis is reachable", responses=problem_responses(503))
 def readyz(request: Request, conn: RedisDep) -> Response:
     try:
@@ -123,11 +127,12 @@ def metrics(request: Request) -> Response:
 
 @asynccontextmanager
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-    # A blip is retried briefly; an outage gives its 503 within a second
-    # (redis-py's default retries for about 5 s).
+    # A blip is retried once; an outage or a stall gives its 503 within about
+    # twice SYNTH_REDIS_TIMEOUT_S (redis-py's default retries for about 5 s).
+    timeout = app.state.settings.redis_timeout_s
     app.state.redis = redis.Redis.from_url(
-        app.state.settings.redis_url, socket_connect_timeout=2, socket_timeout=10,
-        retry=Retry(ExponentialBackoff(cap=0.5, base=0.05), 2))
+        app.state.settings.redis_url, socket_connect_timeout=timeout, socket_timeout=timeout,
+        retry=Retry(ExponentialBackoff(cap=0.2, base=0.05), 1))
     yield
     app.state.redis.close()
 

@@ -20,8 +20,8 @@ from rq.exceptions import AbandonedJobError
 from rq.job import Job
 
 from services.synth.config import Settings, get_settings
-from services.synth.jobs import (drop_queued_chunks, job_key, mark_chunk_done, record_error, resolve_spec_paths,
-                                 transition)
+from services.synth.feed import drop_queued_chunks, feed
+from services.synth.jobs import job_key, mark_chunk_done, record_error, resolve_spec_paths, transition
 from services.synth.schemas import JobState, SynthesisSpec
 from shared.errors import DataSourceError, InvalidInputError
 from shared.matching import build_index
@@ -109,6 +109,7 @@ def run_chunk(job_id: str, chunk: int) -> dict:
     count = write_shard(path, library, index, spec.seed, spec.num_poses, spec.views_per_pose, start, stop)
     seconds = time.time() - t0
     done = mark_chunk_done(conn, job_id, chunk, count, seconds, settings.job_ttl_s)
+    feed(conn, settings, job_id)
     if done == num_chunks:
         finalise_job(conn, job_id, settings, output,
                      inputs={"library_poses": len(library), "pool_entries": len(index.pool)})

@@ -27,7 +27,21 @@ class Settings(BaseSettings):
     queue: str = "synth"
     max_poses: int = Field(200_000, ge=1, description="Largest num_poses a spec may ask for.")
     max_shard_size: int = Field(100_000, ge=1)
-    max_chunks: int = Field(100_000, ge=1, description="Most shards (RQ chunk jobs) one job may have.")
+    max_chunks: int = Field(10_000, ge=1, description="Most shards (RQ chunk jobs) one job may have.")
+    max_total_images: int = Field(
+        10_000_000, ge=1, description="Most images (num_poses x views_per_pose) one job may have.")
+    bytes_per_image: int = Field(
+        20_000, ge=1, description="Estimated bytes of one sample in a shard (a 220x220 JPEG and its "
+                                  "label); a job whose total x this exceeds the free space is refused.")
+    enqueue_window: int = Field(
+        128, ge=1, description="Most unfinished chunks of one job in the RQ queue at a time; the rest are "
+                               "enqueued as chunks finish.")
+    redis_timeout_s: float = Field(
+        2.0, gt=0, description="The API's Redis connect and socket timeout (one retry): a stalled Redis "
+                               "gives a 503 within about twice this.")
+    submit_deadline_s: float = Field(
+        1.0, gt=0, description="A submission Redis runs later than this after the API read its clock "
+                               "does nothing (the API has answered 503 by then).")
     job_ttl_s: int = Field(7 * 24 * 3600, ge=60, description="How long job records stay in Redis.")
     recent_jobs: int = Field(100, ge=1, description="How many jobs GET /synthesize lists.")
 

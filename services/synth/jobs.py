@@ -5,7 +5,8 @@ cache) is ``services.synth.chunks``. This module names it by import path
 only, so the API never imports the synthesis engine (or its numba kernels).
 
 A job of ``total = num_poses * views_per_pose`` images is split into chunks
-of one shard each, enqueued on the ``synth`` RQ queue. Chunk ``c`` covers the
+of one shard each, fed to the ``synth`` RQ queue a window at a time
+(``services.synth.feed``). Chunk ``c`` covers the
 image numbers ``[c * shard_size, min((c + 1) * shard_size, total))`` and
 writes ``<output>/shard-{c:05d}.tar`` through ShardWriter (temporary name,
 atomic rename). Samples depend only on (seed, image number), and the tar bytes
@@ -14,12 +15,20 @@ only on the samples, so running a chunk twice rewrites a byte-identical shard.
 Job state lives in Redis, next to RQ's own keys:
 
 - ``synth:job:{id}``: a hash (spec, state, counts, timings, failure, manifest);
-- ``synth:job:{id}:done``: the set of finished chunk indices. Progress is
-  counted when a chunk index is first added, in one Lua script, so a chunk
-  that is retried or runs twice never counts twice;
+- ``synth:job:{id}:done``: a bitmap of the finished chunks (one bit each).
+  Progress is counted when a chunk's bit is first set, in one Lua script, so
+  a chunk that is retried or runs twice never counts twice;
+- ``synth:job:{id}:next``: how many chunks are enqueued so far (``feed``);
 - ``synth:job:{id}:errors``: the latest chunk errors (JSON, capped);
 - ``synth:jobs``: a sorted set of job ids by creation time;
-- ``synth:output:{resolved output folder}``: which job owns an output folder.
+- ``synth:output:{resolved output folder}``: which job owns an output folder;
+- ``synth:feeding``: the jobs whose chunks are not all enqueued yet.
+
+A submission writes the claim of the output folder, the job hash, its place in
+the recent list and the cursor in one Lua script, which does nothing when Redis
+runs it later than a deadline shortly after the API read Redis's clock: a
+submission that times out (Redis stalled) leaves neither a job nor a claim
+behind its 503, even when Redis resumes and runs the buffered script.
 
 The chunk that brings the done set to ``num_chunks`` finalises the job: it
 writes ``manifest.json`` (spec, counts, every shard once, sorted, with its
@@ -35,17 +44,16 @@ which also checks that the sources exist), a worker once per chunk it runs.
 from __future__ import annotations
 
 import logging
+import shutil
 import time
 import uuid
 from pathlib import Path
 
 import redis
-from rq import Callback, Queue, Retry
-from rq.exceptions import InvalidJobOperation
-from rq.job import Job
-from rq.job import JobStatus as RqStatus
 
 from services.synth.config import Settings
+from services.synth.feed import FEEDING_KEY, chunk_job_id, cursor_key, done_chunks, done_key, drop_queued_chunks, \
+    feed, job_key
 from services.synth.schemas import ChunkError, JobState, JobStatus, Progress, SynthesisSpec, Timings
 from shared.errors import DataSourceError, InvalidInputError, PoseError
 from shared.paths import resolve_under
@@ -53,11 +61,12 @@ from shared.shards import shard_name
 
 log = logging.getLogger(__name__)
 
+__all__ = ["JOBS_KEY", "JobConflictError", "UnknownJobError", "cancel_job", "check_limits", "chunk_job_id",
+           "done_key", "drop_queued_chunks", "get_status", "job_key", "list_jobs", "mark_chunk_done",
+           "record_error", "resolve_spec_paths", "submit_job", "transition"]
+
 JOBS_KEY = "synth:jobs"
 MAX_ERRORS_KEPT = 50
-#: The worker side's RQ functions, by import path.
-RUN_CHUNK = "services.synth.chunks.run_chunk"
-ON_CHUNK_FAILURE = "services.synth.chunks.on_chunk_failure"
 
 
 class UnknownJobError(PoseError):
@@ -68,14 +77,6 @@ class JobConflictError(PoseError):
     """The request conflicts with the state of a job or an output folder."""
 
 
-def job_key(job_id: str) -> str:
-    return f"synth:job:{job_id}"
-
-
-def done_key(job_id: str) -> str:
-    return f"synth:job:{job_id}:done"
-
-
 def errors_key(job_id: str) -> str:
     return f"synth:job:{job_id}:errors"
 
@@ -84,15 +85,10 @@ def output_key(output_folder: str) -> str:
     return f"synth:output:{output_folder}"
 
 
-def chunk_job_id(job_id: str, chunk: int) -> str:
-    """The RQ job id of one chunk (deterministic, so chunks can be found and dropped)."""
-    return f"synth-{job_id}-{chunk:05d}"
-
-
 # --- state transitions (atomic in Redis) -------------------------------------------------------
 
 # KEYS[1] job hash. ARGV: to-state, n, n allowed from-states, then field/value pairs to set.
-# Returns the state after the call (nil when the job does not exist).
+# Returns {state after the call, 1 if this call moved it else 0} (nil when the job does not exist).
 _TRANSITION = """
 local state = redis.call('HGET', KEYS[1], 'state')
 if not state then return nil end
@@ -101,24 +97,56 @@ for i = 3, 2 + n do
   if state == ARGV[i] then
     redis.call('HSET', KEYS[1], 'state', ARGV[1])
     for j = 3 + n, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[j], ARGV[j + 1]) end
-    return ARGV[1]
+    return {ARGV[1], 1}
   end
 end
-return state
+return {state, 0}
 """
 
-# KEYS[1] job hash, KEYS[2] done set. ARGV: chunk, images, seconds, ttl.
-# Counts a chunk only the first time it is added. Returns the number of done chunks.
+# KEYS[1] job hash, KEYS[2] done bitmap. ARGV: chunk, images, seconds, ttl.
+# Counts a chunk only the first time its bit is set. Returns the number of done chunks.
 _CHUNK_DONE = """
 if redis.call('EXISTS', KEYS[1]) == 0 then return -1 end
-if redis.call('SADD', KEYS[2], ARGV[1]) == 1 then
+if redis.call('SETBIT', KEYS[2], ARGV[1], 1) == 0 then
   redis.call('HINCRBY', KEYS[1], 'done_images', ARGV[2])
   redis.call('HINCRBYFLOAT', KEYS[1], 'chunk_s', ARGV[3])
 end
 redis.call('EXPIRE', KEYS[1], ARGV[4])
 redis.call('EXPIRE', KEYS[2], ARGV[4])
-return redis.call('SCARD', KEYS[2])
+return redis.call('BITCOUNT', KEYS[2])
 """
+
+# KEYS: claim, job hash, recent list, cursor, feeding set. ARGV: job id, deadline (ms, Redis clock),
+# ttl, now, spec, total, num_chunks. Claims the output and creates the job, or does nothing.
+_SUBMIT = """
+local t = redis.call('TIME')
+if tonumber(t[1]) * 1000 + math.floor(tonumber(t[2]) / 1000) > tonumber(ARGV[2]) then return {'late'} end
+local owner = redis.call('GET', KEYS[1])
+if owner then
+  if owner == ARGV[1] then return {'ok'} end
+  return {'taken', owner}
+end
+redis.call('SET', KEYS[1], ARGV[1], 'EX', ARGV[3])
+redis.call('HSET', KEYS[2], 'spec', ARGV[5], 'state', 'queued', 'total', ARGV[6], 'num_chunks', ARGV[7],
+           'done_images', 0, 'chunk_s', 0, 'created_at', ARGV[4])
+redis.call('EXPIRE', KEYS[2], ARGV[3])
+redis.call('ZADD', KEYS[3], ARGV[4], ARGV[1])
+redis.call('SET', KEYS[4], 0, 'EX', ARGV[3])
+redis.call('SADD', KEYS[5], ARGV[1])
+return {'ok'}
+"""
+
+
+def _move(conn: redis.Redis, job_id: str, to: JobState, from_states: tuple[JobState, ...],
+          **fields: str | float) -> tuple[JobState, bool] | None:
+    args = [to.value, len(from_states), *(s.value for s in from_states)]
+    for k, v in fields.items():
+        args += [k, str(v)]
+    out = conn.eval(_TRANSITION, 1, job_key(job_id), *args)
+    if out is None:
+        return None
+    state = out[0].decode() if isinstance(out[0], bytes) else out[0]
+    return JobState(state), bool(int(out[1]))
 
 
 def transition(conn: redis.Redis, job_id: str, to: JobState, from_states: tuple[JobState, ...],
@@ -128,11 +156,8 @@ def transition(conn: redis.Redis, job_id: str, to: JobState, from_states: tuple[
     Returns the state after the call (unchanged if the move was not allowed),
     or None when the job does not exist.
     """
-    args = [to.value, len(from_states), *(s.value for s in from_states)]
-    for k, v in fields.items():
-        args += [k, str(v)]
-    state = conn.eval(_TRANSITION, 1, job_key(job_id), *args)
-    return None if state is None else JobState(state.decode() if isinstance(state, bytes) else state)
+    out = _move(conn, job_id, to, from_states, **fields)
+    return None if out is None else out[0]
 
 
 def record_error(conn: redis.Redis, job_id: str, chunk: int, message: str, attempts_left: int,
@@ -147,7 +172,7 @@ def record_error(conn: redis.Redis, job_id: str, chunk: int, message: str, attem
 
 
 def mark_chunk_done(conn: redis.Redis, job_id: str, chunk: int, images: int, seconds: float, ttl_s: int) -> int:
-    """Add ``chunk`` to the job's done set, counting its images and time the first time only.
+    """Set ``chunk``'s bit in the job's done bitmap, counting its images and time the first time only.
 
     Returns the number of done chunks, or -1 when the job record is gone.
     """
@@ -181,26 +206,45 @@ def resolve_spec_paths(spec: SynthesisSpec, settings: Settings, check_exists: bo
 # --- submission, status, listing, cancellation ---------------------------------------------------
 
 def check_limits(spec: SynthesisSpec, settings: Settings) -> None:
-    """Refuse specs over the configured maxima (InvalidInputError with the field name)."""
+    """Refuse specs over the configured maxima (InvalidInputError naming the limit and its value)."""
+    def refuse(what: str, value: int, limit: int, setting: str, field: str, hint: str = "") -> None:
+        raise InvalidInputError(f"{what} {value} is over the maximum of {limit} (SYNTH_{setting.upper()}){hint}",
+                                field=field, limit=setting, maximum=limit, value=value)
+
     if spec.num_poses > settings.max_poses:
-        raise InvalidInputError(f"num_poses {spec.num_poses} is over the maximum of {settings.max_poses} "
-                                "(SYNTH_MAX_POSES)", field="num_poses")
+        refuse("num_poses", spec.num_poses, settings.max_poses, "max_poses", "num_poses")
     if spec.shard_size > settings.max_shard_size:
-        raise InvalidInputError(f"shard_size {spec.shard_size} is over the maximum of "
-                                f"{settings.max_shard_size} (SYNTH_MAX_SHARD_SIZE)", field="shard_size")
+        refuse("shard_size", spec.shard_size, settings.max_shard_size, "max_shard_size", "shard_size")
+    if spec.total_images > settings.max_total_images:
+        refuse("the job's image count (num_poses x views_per_pose)", spec.total_images,
+               settings.max_total_images, "max_total_images", "num_poses")
     if spec.num_chunks > settings.max_chunks:
-        raise InvalidInputError(f"the job would have {spec.num_chunks} shards, over the maximum of "
-                                f"{settings.max_chunks} (SYNTH_MAX_CHUNKS): raise shard_size",
-                                field="shard_size")
+        refuse("the job's shard count", spec.num_chunks, settings.max_chunks, "max_chunks", "shard_size",
+               ": raise shard_size")
+
+
+def check_free_space(spec: SynthesisSpec, settings: Settings, output: Path) -> None:
+    """Refuse a job whose estimated output (total x SYNTH_BYTES_PER_IMAGE) exceeds the free space."""
+    folder = output
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    free = shutil.disk_usage(folder).free
+    need = spec.total_images * settings.bytes_per_image
+    if need > free:
+        raise InvalidInputError(
+            f"the job's output, about {need} bytes ({spec.total_images} images x {settings.bytes_per_image} "
+            f"bytes, SYNTH_BYTES_PER_IMAGE), is over the {free} bytes free under the output root",
+            field="num_poses", limit="free_space", maximum=free, value=need)
 
 
 def submit_job(conn: redis.Redis, settings: Settings, spec: SynthesisSpec) -> str:
-    """Validate a spec against the roots and limits, record the job and enqueue its chunks.
+    """Validate a spec against the roots, limits and free space, record the job, feed its first chunks.
 
-    The job hash, its place in the recent list and every chunk are written in
-    one MULTI/EXEC transaction: either the job is accepted with all its
-    chunks in Redis, or (Redis down) nothing is and redis.ConnectionError
-    propagates. Returns the new job id.
+    The output claim and the job record are created together by one Lua
+    script, or not at all (``_SUBMIT``: nothing when Redis runs it after the
+    deadline). Redis errors propagate (503) with nothing changed. Once the job
+    exists, its first window of chunks is enqueued (``feed``); when that fails,
+    the job stays accepted and a worker's maintenance feeds it. Returns the id.
 
     Raises InvalidInputError (PathOutsideRootError, limits), DataSourceError
     (missing source) and JobConflictError (output folder not empty or owned
@@ -211,42 +255,22 @@ def submit_job(conn: redis.Redis, settings: Settings, spec: SynthesisSpec) -> st
     if output.exists() and (not output.is_dir() or any(output.iterdir())):
         raise JobConflictError(f"output {spec.output!r} already exists and is not an empty folder; "
                                "choose another output name", output=spec.output)
+    check_free_space(spec, settings, output)
     job_id = uuid.uuid4().hex
-    claim = output_key(str(output))
-    if not conn.set(claim, job_id, nx=True, ex=settings.job_ttl_s):
-        owner = conn.get(claim)
-        raise JobConflictError(f"output {spec.output!r} belongs to job {owner.decode() if owner else '?'}",
-                               output=spec.output)
-    now = time.time()
-    queue = Queue(settings.queue, connection=conn)
-    chunks = [
-        Queue.prepare_data(
-            RUN_CHUNK, (job_id, c), job_id=chunk_job_id(job_id, c),
-            description=f"synth {job_id} chunk {c}/{spec.num_chunks}",
-            timeout=settings.chunk_timeout_s,
-            retry=Retry(max=settings.chunk_retries) if settings.chunk_retries else None,
-            on_failure=Callback(ON_CHUNK_FAILURE),
-            result_ttl=settings.job_ttl_s, failure_ttl=settings.job_ttl_s,
-        )
-        for c in range(spec.num_chunks)
-    ]
+    seconds, micros = conn.time()
+    deadline_ms = seconds * 1000 + micros // 1000 + round(1000 * settings.submit_deadline_s)
+    keys = [output_key(str(output)), job_key(job_id), JOBS_KEY, cursor_key(job_id), FEEDING_KEY]
+    out = conn.eval(_SUBMIT, len(keys), *keys, job_id, deadline_ms, settings.job_ttl_s, time.time(),
+                    spec.model_dump_json(), spec.total_images, spec.num_chunks)
+    verdict = out[0].decode()
+    if verdict == "late":
+        raise redis.TimeoutError("Redis answered the submission after its deadline; nothing was changed")
+    if verdict == "taken":
+        raise JobConflictError(f"output {spec.output!r} belongs to job {out[1].decode()}", output=spec.output)
     try:
-        with conn.pipeline(transaction=True) as pipe:
-            pipe.hset(job_key(job_id), mapping={
-                "spec": spec.model_dump_json(), "state": JobState.queued.value,
-                "total": spec.total_images, "num_chunks": spec.num_chunks,
-                "done_images": 0, "chunk_s": 0.0, "created_at": now,
-            })
-            pipe.expire(job_key(job_id), settings.job_ttl_s)
-            pipe.zadd(JOBS_KEY, {job_id: now})
-            queue.enqueue_many(chunks, pipeline=pipe)
-            pipe.execute()
-    except Exception:
-        try:
-            conn.delete(claim)
-        except redis.RedisError:
-            pass  # the claim expires with the job TTL
-        raise
+        feed(conn, settings, job_id)
+    except redis.RedisError as e:
+        log.warning("job %s: first chunks not enqueued (%s); a worker will feed them", job_id, e)
     log.info("job %s: %d images in %d chunks -> %s", job_id, spec.total_images, spec.num_chunks, spec.output)
     return job_id
 
@@ -263,21 +287,21 @@ def get_status(conn: redis.Redis, job_id: str) -> JobStatus:
     """The job's state, progress, shards so far, errors and timings (UnknownJobError if absent)."""
     with conn.pipeline(transaction=True) as pipe:
         pipe.hgetall(job_key(job_id))
-        pipe.smembers(done_key(job_id))
+        pipe.get(done_key(job_id))
         pipe.lrange(errors_key(job_id), 0, -1)
         h, done, errors = pipe.execute()
     if not h:
         raise UnknownJobError(f"no synthesis job {job_id!r}", job_id=job_id)
     state = JobState(h[b"state"].decode())
     spec = SynthesisSpec.model_validate_json(h[b"spec"])
-    done_chunks = sorted(int(c) for c in done)
+    finished = done_chunks(done or b"")
     started, ended = _float(h.get(b"started_at")), _float(h.get(b"ended_at"))
     elapsed = None if started is None else (ended or time.time()) - started
     return JobStatus(
         job_id=job_id, state=state, spec=spec,
         progress=Progress(done=int(h[b"done_images"]), total=int(h[b"total"]),
-                          chunks_done=len(done_chunks), chunks_total=int(h[b"num_chunks"])),
-        shards=[shard_name(c) for c in done_chunks],
+                          chunks_done=len(finished), chunks_total=int(h[b"num_chunks"])),
+        shards=[shard_name(c) for c in finished],
         errors=[ChunkError.model_validate_json(e) for e in errors],
         failure=_text(h.get(b"failure")), manifest=_text(h.get(b"manifest")),
         timings=Timings(created_at=float(h[b"created_at"]), started_at=started, ended_at=ended,
@@ -297,37 +321,19 @@ def list_jobs(conn: redis.Redis, settings: Settings) -> list[JobStatus]:
     return out
 
 
-def cancel_job(conn: redis.Redis, settings: Settings, job_id: str) -> JobStatus:
+def cancel_job(conn: redis.Redis, settings: Settings, job_id: str) -> tuple[JobStatus, bool]:
     """Cancel a queued or running job: queued chunks are dropped, running ones finish their shard.
 
-    Cancelling a cancelled job is a no-op; a finished or failed job raises
+    Returns the status and whether this call cancelled the job: cancelling a
+    cancelled job is a no-op (False). A finished or failed job raises
     JobConflictError, an unknown one UnknownJobError.
     """
-    state = transition(conn, job_id, JobState.cancelled, (JobState.queued, JobState.running),
-                       ended_at=time.time())
-    if state is None:
+    out = _move(conn, job_id, JobState.cancelled, (JobState.queued, JobState.running), ended_at=time.time())
+    if out is None:
         raise UnknownJobError(f"no synthesis job {job_id!r}", job_id=job_id)
+    state, moved = out
     if state is not JobState.cancelled:
         raise JobConflictError(f"job {job_id} is already {state.value}", job_id=job_id, state=state.value)
-    drop_queued_chunks(conn, job_id)
-    return get_status(conn, job_id)
-
-
-def drop_queued_chunks(conn: redis.Redis, job_id: str) -> int:
-    """Cancel the job's chunks that RQ has not started yet. Returns how many were dropped.
-
-    A chunk that starts anyway (a race with a worker) sees the job's terminal
-    state and returns without writing.
-    """
-    num_chunks = int(conn.hget(job_key(job_id), "num_chunks") or 0)
-    ids = [chunk_job_id(job_id, c) for c in range(num_chunks)]
-    dropped = 0
-    for job in Job.fetch_many(ids, connection=conn):
-        if job is not None and job.get_status(refresh=False) in (RqStatus.QUEUED, RqStatus.SCHEDULED,
-                                                                 RqStatus.DEFERRED):
-            try:
-                job.cancel()
-                dropped += 1
-            except InvalidJobOperation:
-                pass
-    return dropped
+    if moved:
+        drop_queued_chunks(conn, job_id)
+    return get_status(conn, job_id), moved

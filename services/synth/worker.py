@@ -21,6 +21,8 @@ added back:
   retry each abandoned chunk (``Retry(max=SYNTH_CHUNK_RETRIES)``) or fail it.
   A new worker runs the maintenance when it starts, so restarting a killed
   worker recovers its chunk immediately.
+- the maintenance also feeds every job whose chunks are not all enqueued yet
+  (``services.synth.feed``), in case the feed after its submission was lost.
 
 A chunk that raises is recorded in the job status by the failure callback
 and retried by RQ; the worker itself carries on with the next chunk.
@@ -41,7 +43,7 @@ from rq.executions import Execution
 from rq.job import Job
 from rq.registry import StartedJobRegistry
 
-from services.synth import chunks
+from services.synth import chunks, feed
 from services.synth.config import Settings, get_settings
 
 log = logging.getLogger(__name__)
@@ -102,6 +104,10 @@ class SynthWorker(SimpleWorker):
                     StartedJobRegistry(queue=queue).cleanup(exception_handlers=self._exc_handlers)
             except redis.RedisError as e:
                 log.warning("worker %s: dead-lease check failed: %s", self.name, e)
+        try:
+            feed.feed_all(self.connection, get_settings())
+        except redis.RedisError as e:
+            log.warning("worker %s: feeding jobs failed: %s", self.name, e)
         super().run_maintenance_tasks()
 
 

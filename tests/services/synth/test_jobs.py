@@ -136,10 +136,9 @@ def test_finalising_twice_changes_nothing(conn, settings, work):
 def test_cancelled_job_runs_no_more_chunks(conn, settings, work):
     job_id, _ = submit(conn, settings)
     chunks.run_chunk(job_id, 0)
-    status = jobs.cancel_job(conn, settings, job_id)
-    assert status.state is JobState.cancelled and status.shards == ["shard-00000.tar"]
-    assert [Job.fetch(jobs.chunk_job_id(job_id, c), connection=conn).get_status() for c in (1, 2)] \
-        == [RqStatus.CANCELED] * 2
+    status, cancelled_now = jobs.cancel_job(conn, settings, job_id)
+    assert cancelled_now and status.state is JobState.cancelled and status.shards == ["shard-00000.tar"]
+    assert [Job.exists(jobs.chunk_job_id(job_id, c), connection=conn) for c in (1, 2)] == [False] * 2
     assert chunks.run_chunk(job_id, 1) == {"skipped": "cancelled"}  # a chunk that raced the cancel
     work()
     assert [p.name for p in list_shards(settings.output_root / "run-a")] == ["shard-00000.tar"]

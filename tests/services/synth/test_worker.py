@@ -111,7 +111,7 @@ def test_cancel_lets_the_running_chunk_finish_its_shard(conn, settings, synth_en
     try:
         wait_for(lambda: out.is_dir() and any(TMP_MARK in p.name for p in out.iterdir()), 60,
                  "a chunk to be running")
-        assert jobs.cancel_job(conn, settings, job_id).state is JobState.cancelled
+        assert jobs.cancel_job(conn, settings, job_id)[0].state is JobState.cancelled
         wait_for(lambda: jobs.get_status(conn, job_id).shards, 60, "the running chunk's shard")
         wait_for(lambda: Queue(settings.queue, connection=conn).count == 0 and
                  not Queue(settings.queue, connection=conn).started_job_registry.get_job_ids(), 30,
