@@ -54,3 +54,43 @@ def resolve_under(root: str | os.PathLike, user_path: str, allow_root: bool = Tr
         raise PathOutsideRootError(f"{user_path!r} is the root itself; name a folder inside it",
                                    path=user_path, reason="is root")
     return resolved
+
+
+def check_tree_under(root: str | os.PathLike, top: str | os.PathLike) -> int:
+    """Check that ``top`` and everything under it (symlinks followed) resolves inside ``root``.
+
+    root: the configured root folder. top: a file or folder already resolved
+    under it (``resolve_under``); one that does not exist is left to the
+    loader. Folders reached through symlinks that stay inside the root are
+    walked too, each real folder once. Returns how many entries were checked.
+
+    Raises PathOutsideRootError naming the entry relative to the root (never
+    the host path it leads to) when a nested symlink leads out of the root.
+    """
+    base = Path(root).resolve()
+    top = Path(top)
+
+    def check(path: Path) -> Path:
+        real = path.resolve()
+        if not real.is_relative_to(base):
+            shown = os.path.relpath(path, base) if path.is_relative_to(base) else path.name
+            raise PathOutsideRootError(f"{shown!r} resolves outside the configured root", path=shown,
+                                       reason="outside root")
+        return real
+
+    if not top.exists():
+        return 0
+    checked, seen = 1, set()
+    stack = [check(top)]
+    while stack:
+        folder = stack.pop()
+        if not folder.is_dir() or folder in seen:
+            continue
+        seen.add(folder)
+        for entry in os.scandir(folder):
+            checked += 1
+            path = Path(entry.path)
+            real = check(path) if entry.is_symlink() else path
+            if real.is_dir():
+                stack.append(real)
+    return checked

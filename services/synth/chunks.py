@@ -25,8 +25,10 @@ from services.synth.jobs import job_key, mark_chunk_done, record_error, resolve_
 from services.synth.schemas import JobState, SynthesisSpec
 from shared.errors import DataSourceError, InvalidInputError
 from shared.matching import build_index
+from shared.paths import check_tree_under
 from shared.mocap import build_library
 from shared.shards import SHARD_SUFFIX, TMP_MARK, chunk_range, code_version, shard_name, write_manifest
+from shared.sources import _image_folders as image_folders  # the json readers' own search rule
 from shared.sources import load_pool
 from shared.synthesis import write_shard
 
@@ -43,6 +45,8 @@ class InputCache:
 
     def __init__(self, maxsize: int = 2) -> None:
         self.maxsize = maxsize
+        #: When set, every source is checked to lie wholly under it before it is loaded.
+        self.root: Path | None = None
         self._items: OrderedDict[tuple, object] = OrderedDict()
         self.loads: Counter[str] = Counter()
 
@@ -60,11 +64,26 @@ class InputCache:
             self._items.popitem(last=False)
         return value
 
+    def check(self, sources: list[tuple[str, Path]]) -> None:
+        """Every file a loader may open for ``sources`` resolves under the root (PathOutsideRootError)."""
+        if self.root is None:
+            return
+        for fmt, path in sources:
+            folders = [path]
+            if fmt in ("coco", "mpii") and path.is_file():  # the image folders the json readers search
+                folders = [path, *image_folders(path, None)]
+            for folder in folders:
+                check_tree_under(self.root, folder)
+
     def library(self, sources: list[tuple[str, Path]]):
-        return self.get("library", tuple((f, str(p)) for f, p in sources), lambda: build_library(sources))
+        def load():
+            self.check(sources)
+            return build_library(sources)
+        return self.get("library", tuple((f, str(p)) for f, p in sources), load)
 
     def index(self, sources: list[tuple[str, Path]], mirror: bool, max_images: int | None):
         def load():
+            self.check(sources)
             return build_index(load_pool(sources, mirror=mirror, max_images=max_images))
         return self.get("index", (tuple((f, str(p)) for f, p in sources), mirror, max_images), load)
 
@@ -101,6 +120,7 @@ def run_chunk(job_id: str, chunk: int) -> dict:
     spec = SynthesisSpec.model_validate_json(h[0])
     total, num_chunks = int(h[1]), int(h[2])
     mocap, images, output = resolve_spec_paths(spec, settings)
+    INPUTS.root = settings.data_root
     library = INPUTS.library(mocap)
     index = INPUTS.index(images, spec.mirror, spec.max_images)
 

@@ -6,7 +6,7 @@ so the pose library and the matcher-ready 2D pool that a chunk loads stay in
 and indexing the pool is the slow part, and it happens once per worker and
 source set, not once per chunk.
 
-Running in-process loses the forking worker's supervision, so two things are
+Running in-process loses the forking worker's supervision, so these are
 added back:
 
 - a heartbeat thread refreshes the chunk's lease in RQ's StartedJobRegistry
@@ -14,13 +14,16 @@ added back:
   heartbeats long. A worker that dies (SIGKILL, lost host) stops refreshing,
   and its chunk counts as abandoned soon after, instead of after RQ's
   default of the job timeout plus a minute;
-- the periodic maintenance, which every worker runs (one at a time, under
-  RQ's lock), first expires at once the leases held by workers that are known
-  to be dead (their RQ worker record is gone, or they ran on this host under
-  a pid that no longer exists), then lets RQ's own StartedJobRegistry cleanup
-  retry each abandoned chunk (``Retry(max=SYNTH_CHUNK_RETRIES)``) or fail it.
-  A new worker runs the maintenance when it starts, so restarting a killed
-  worker recovers its chunk immediately.
+- a lease is judged by its own heartbeat only: RQ's StartedJobRegistry
+  cleanup, which the periodic maintenance runs (one worker at a time, under
+  RQ's lock), retries each chunk whose lease has run out
+  (``Retry(max=SYNTH_CHUNK_RETRIES)``) or fails it. Worker records (hostname,
+  pid) are never taken as evidence of death: Redis may lose them (a restart
+  without persistence) while the worker lives, and a restarted container may
+  reuse its predecessor's hostname and pid. A killed worker's chunk is
+  therefore run again within one lease plus one maintenance interval of the
+  kill (``SYNTH_HEARTBEAT_S`` x 3 + ``SYNTH_MAINTENANCE_S``), by whichever
+  worker runs the maintenance first, a restarted one included;
 - the maintenance also feeds every job whose chunks are not all enqueued yet
   (``services.synth.feed``), in case the feed after its submission was lost.
 
@@ -32,16 +35,12 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
-import socket
 import threading
 import time
 
 import redis
 from rq import Queue, SimpleWorker
-from rq.executions import Execution
 from rq.job import Job
-from rq.registry import StartedJobRegistry
 
 from services.synth import chunks, feed
 from services.synth.config import Settings, get_settings
@@ -96,55 +95,11 @@ class SynthWorker(SimpleWorker):
                                                        exception_handler=self._pubsub_exception_handler)
 
     def run_maintenance_tasks(self) -> None:
-        for queue in self.queues:
-            try:
-                n = expire_dead_leases(queue, self.hostname)
-                if n:
-                    log.warning("worker %s: %d chunk(s) of dead workers are re-enqueued", self.name, n)
-                    StartedJobRegistry(queue=queue).cleanup(exception_handlers=self._exc_handlers)
-            except redis.RedisError as e:
-                log.warning("worker %s: dead-lease check failed: %s", self.name, e)
         try:
             feed.feed_all(self.connection, get_settings())
         except redis.RedisError as e:
             log.warning("worker %s: feeding jobs failed: %s", self.name, e)
         super().run_maintenance_tasks()
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def expire_dead_leases(queue: Queue, hostname: str | None = None) -> int:
-    """Expire now the StartedJobRegistry entries of workers known to be dead.
-
-    A worker is known dead when its RQ worker hash is gone, or when it ran on
-    ``hostname`` (this host) and its pid no longer exists. Entries of live or
-    unknown workers are left to their lease. Returns how many were expired;
-    RQ's ``StartedJobRegistry.cleanup`` then retries or fails those chunks.
-    """
-    conn = queue.connection
-    registry = StartedJobRegistry(queue=queue)
-    hostname = hostname or socket.gethostname()
-    expired = 0
-    for job_id, execution_id in registry.get_job_and_execution_ids(cleanup=False):
-        try:
-            execution = Execution.fetch(execution_id, job_id, connection=conn)
-        except ValueError:
-            continue  # its hash expired with the lease: the regular cleanup handles it
-        host, pid = conn.hmget(SimpleWorker.redis_worker_namespace_prefix + execution.worker_name,
-                               "hostname", "pid")
-        dead = host is None or (host.decode() == hostname and pid is not None and not _pid_alive(int(pid)))
-        if dead:
-            conn.zadd(registry.key, {execution.composite_key: 0}, xx=True)
-            expired += 1
-    return expired
 
 
 def build_worker(settings: Settings, connection: redis.Redis, name: str | None = None) -> SynthWorker:

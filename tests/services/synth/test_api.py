@@ -144,6 +144,31 @@ def test_redis_down_gives_503_and_accepts_nothing(offline_api):
     assert httpx.get(f"{offline_api}/healthz", timeout=10).json() == {"status": "ok"}
 
 
+@pytest.fixture(scope="module")
+def limits_api(tmp_path_factory):
+    """A server with the default limits, a huge SYNTH_BYTES_PER_IMAGE and no Redis behind it."""
+    tmp = tmp_path_factory.mktemp("limits")
+    for name in ("mocap", "lsp"):
+        shutil.copytree(SYNTH_FIXTURE / name, tmp / "data" / name)
+    env = {"SYNTH_REDIS_URL": f"redis://127.0.0.1:{free_port()}/0", "SYNTH_DATA_ROOT": str(tmp / "data"),
+           "SYNTH_OUTPUT_ROOT": str(tmp / "out"), "SYNTH_BYTES_PER_IMAGE": str(10**12)}
+    with uvicorn_server(APP, env) as base:
+        yield base
+
+
+def test_total_images_over_the_cap_are_refused(limits_api):
+    spec = fixture_spec(num_poses=200_000, views_per_pose=3600, shard_size=100_000)
+    body = assert_problem(post(limits_api, spec, headers=None), 422, "invalid-spec")
+    assert "SYNTH_MAX_TOTAL_IMAGES" in body["detail"] and "720000000" in body["detail"]
+    assert (body["limit"], body["maximum"], body["value"]) == ("max_total_images", 10_000_000, 720_000_000)
+
+
+def test_output_over_the_free_space_is_refused(limits_api):
+    body = assert_problem(post(limits_api, fixture_spec(), headers=None), 422, "invalid-spec")
+    assert body["limit"] == "free_space" and body["value"] == 20 * 10**12 > body["maximum"]
+    assert "SYNTH_BYTES_PER_IMAGE" in body["detail"] and "free" in body["detail"]
+
+
 def test_unknown_route_is_a_problem_too(offline_api):
     assert_problem(httpx.get(f"{offline_api}/nope", timeout=10), 404, "about:blank")
 
@@ -200,6 +225,7 @@ def test_cancel_drops_queued_chunks(api, work, settings):
     status = httpx.get(f"{api}/synthesize/{job_id}", timeout=10).json()
     assert status["state"] == "cancelled" and status["shards"] == [] and status["manifest"] is None
     assert httpx.delete(f"{api}/synthesize/{job_id}", headers=AUTH, timeout=10).json()["state"] == "cancelled"
+    assert "synth_jobs_cancelled_total 1.0" in httpx.get(f"{api}/metrics", timeout=10).text  # counted once
 
 
 # --- end to end ---------------------------------------------------------------------------------

@@ -11,6 +11,8 @@ import httpx
 import pytest
 import redis
 
+from services.synth import jobs
+from services.synth.schemas import SynthesisSpec
 from tests.services.synth.support import assert_problem, fixture_spec, start_worker, wait_for
 from tests.support import redis_server, restart_redis, stop_process, uvicorn_server
 
@@ -95,3 +97,24 @@ def test_too_many_chunks_are_refused_by_default(stalled_api):
     spec = fixture_spec(num_poses=100_000, views_per_pose=1, shard_size=1)
     body = assert_problem(httpx.post(f"{base}/synthesize", json=spec, timeout=60), 422, "invalid-spec")
     assert "SYNTH_MAX_CHUNKS" in body["detail"] and body["maximum"] == 10_000
+
+
+def test_redis_restart_under_live_workers_gives_no_false_abandonment(own_redis, synth_env, settings, tmp_path):
+    url, procs = own_redis
+    env = {**synth_env, "SYNTH_REDIS_URL": url}
+    workers = [start_worker(env, tmp_path / f"worker-{i}.log") for i in (1, 2)]
+    try:
+        conn = redis.Redis.from_url(url)
+        wait_for(lambda: len(conn.smembers("rq:workers")) == 2, 60, "two workers to register")
+        restart_redis(url, procs)  # an empty Redis: the workers' records are gone, the workers are not
+        time.sleep(2)  # the workers reconnect
+        spec = fixture_spec(num_poses=6, views_per_pose=10, shard_size=60)  # one chunk of many leases
+        job_id = jobs.submit_job(conn, settings, SynthesisSpec(**spec))
+        status = wait_for(lambda: (s := jobs.get_status(conn, job_id)).state.is_terminal and s, 120,
+                          "the job to end", interval_s=0.2)
+    finally:
+        for proc in workers:
+            stop_process(proc)
+    assert status.state.value == "finished", status
+    assert status.errors == []  # no chunk was taken for abandoned
+    assert status.timings.chunk_s > 3 * settings.lease_s  # the chunk outlived several leases

@@ -13,7 +13,6 @@ from rq import Queue
 
 from services.synth import chunks, jobs
 from services.synth.schemas import JobState, SynthesisSpec
-from services.synth.worker import expire_dead_leases
 from shared.shards import TMP_MARK, iter_shard, list_shards
 from tests.services.synth.support import fixture_spec, read_samples, start_worker, wait_for
 from tests.support import REPO, stop_process
@@ -124,17 +123,34 @@ def test_cancel_lets_the_running_chunk_finish_its_shard(conn, settings, synth_en
     assert len(list(iter_shard(out / status.shards[0]))) == 10
 
 
-def test_dead_lease_check_leaves_live_workers_alone(conn, settings, work):
-    submit(conn, settings)
-    queue = Queue(settings.queue, connection=conn)
-    assert expire_dead_leases(queue) == 0  # nothing running
-    work()
-    assert expire_dead_leases(queue) == 0
-
-
 def test_worker_without_roots_fails_at_start_up(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("SYNTH_")}
     r = subprocess.run([sys.executable, "-m", "services.synth.worker", "--burst"], cwd=REPO, env=env,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode != 0
     assert "data_root" in r.stderr and "output_root" in r.stderr
+
+
+def test_nested_symlink_out_of_the_data_root_fails_the_job(conn, settings, work, tmp_path):
+    outside = tmp_path / "outside"
+    shutil.copytree(settings.data_root / "lsp" / "images", outside / "images")
+    nested = settings.data_root / "nested_lsp"
+    nested.mkdir()
+    shutil.copy(settings.data_root / "lsp" / "joints.mat", nested / "joints.mat")
+    os.symlink(outside / "images", nested / "images")
+    job_id = submit(conn, settings, image_sources=[{"format": "lsp", "path": "nested_lsp"}])
+    work()
+    status = jobs.get_status(conn, job_id)
+    assert status.state is JobState.failed and status.shards == []
+    assert "nested_lsp/images" in status.failure and "outside the configured root" in status.failure
+    assert str(tmp_path) not in status.failure and [e.attempts_left for e in status.errors] == [0]
+
+
+def test_symlink_inside_the_data_root_keeps_working(conn, settings, work):
+    inside = settings.data_root / "linked_lsp"
+    inside.mkdir()
+    shutil.copy(settings.data_root / "lsp" / "joints.mat", inside / "joints.mat")
+    os.symlink(settings.data_root / "lsp" / "images", inside / "images")
+    job_id = submit(conn, settings, image_sources=[{"format": "lsp", "path": "linked_lsp"}])
+    work()
+    assert state_of(conn, job_id) is JobState.finished
