@@ -19,6 +19,7 @@ from fastapi import APIRouter, Depends, Query, Request, Response
 
 from services.common.app import app_settings
 from services.common.problems import RequestProblem, problem_responses
+from services.common.redact import public_view
 from services.infer.config import Settings
 from services.infer.model import Estimate, PoseModel, estimate_upload, render_estimate
 from services.infer.problems import CATALOG, UPLOAD_PROBLEMS, with_instance
@@ -123,8 +124,9 @@ async def readyz(model: ModelDep) -> dict[str, str]:
 @router.get("/model", operation_id="model_card", response_model=dict[str, Any], summary="The model card",
             responses=_not_loaded("/model"))
 async def model_card(model: ModelDep) -> dict[str, Any]:
-    """The model card (model.json) of the loaded model, as checked against its graph."""
-    return model.card
+    """The model card (model.json) of the loaded model, as checked against its graph; command lines are
+    left out and host paths cut to their last component."""
+    return public_view(model.card)
 
 
 @router.get("/metrics", operation_id="metrics", response_class=Response, summary="Prometheus metrics",

@@ -19,6 +19,7 @@ from rq import get_current_job
 from rq.exceptions import AbandonedJobError
 from rq.job import Job
 
+from services.common.redact import redact_paths
 from services.synth.config import Settings, get_settings
 from services.synth.feed import drop_queued_chunks, feed
 from services.synth.jobs import job_key, mark_chunk_done, record_error, resolve_spec_paths, transition
@@ -187,7 +188,9 @@ def on_chunk_failure(job: Job, connection: redis.Redis, exc_type, exc_value, tb)
         if isinstance(exc_value, AbandonedJobError):
             message = "worker died while running the chunk (abandoned)"
         else:
-            message = f"{exc_type.__name__}: {exc_value}"
+            settings = get_settings()
+            message = redact_paths(f"{exc_type.__name__}: {exc_value}", [settings.data_root.resolve(),
+                                   settings.output_root.resolve(), settings.data_root, settings.output_root])
         record_error(connection, job_id, chunk, message, attempts_left, get_settings().job_ttl_s)
         if attempts_left == 0:
             state = transition(connection, job_id, JobState.failed, (JobState.queued, JobState.running),

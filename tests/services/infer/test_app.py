@@ -21,6 +21,7 @@ from services.infer.schemas import EXAMPLE_ESTIMATE, EstimateResponse
 from shared.skeleton import JOINTS
 from tests.fixtures.infer.make_model import MEAN, STD, example_crop, make_params
 from tests.services.infer.support import encode, upload, uniform
+from tests.support import uvicorn_server
 
 PARAMS = make_params()
 UNITS = {"pose_3d": "mm, camera frame, torso-centred", "pose_2d": "px, input image"}
@@ -180,3 +181,24 @@ def test_metrics_count_requests_latency_and_errors(client: httpx.Client) -> None
             == _metric(before, "infer_request_duration_seconds_count", **count) + 2)
     assert _metric(after, "infer_request_duration_seconds_bucket", route="/estimate", le="+Inf") >= 2
     assert _metric(after, "infer_model_duration_seconds_count") >= 1
+
+
+def test_model_card_names_no_host_paths_and_no_command_lines(model_dir: Path, tmp_path: Path) -> None:
+    card = json.loads((model_dir / "model.json").read_text())
+    card["training"] = {"command": "python -m services.train fit --run-dir /srv/build/run-7 --seed 3",
+                        "weights": {"path": "/srv/build/models/default/weights.pt", "sha256": "ab"},
+                        "inputs": ["/srv/build/var/shards", "relative/shards"],
+                        "note": "trained on /srv/build/var/lifted for 3000 steps"}
+    built = tmp_path / "model"
+    built.mkdir()
+    (built / "model.onnx").write_bytes((model_dir / "model.onnx").read_bytes())
+    (built / "model.json").write_text(json.dumps(card))
+    env = {"INFER_MODEL_DIR": str(built), "INFER_INTRA_OP_THREADS": "1"}
+    with uvicorn_server("services.infer.app:app", env, ready_path="/readyz") as base:
+        r = httpx.get(f"{base}/model", timeout=30)
+    assert r.status_code == 200
+    assert "/srv" not in r.text and "--run-dir" not in r.text
+    shown = r.json()["training"]
+    assert shown == {"weights": {"path": "weights.pt", "sha256": "ab"}, "inputs": ["shards", "relative/shards"],
+                     "note": "trained on lifted for 3000 steps"}
+    assert r.json()["top_k"] == card["top_k"]

@@ -10,6 +10,7 @@ from concurrent.futures import ThreadPoolExecutor
 import httpx
 import pytest
 import redis
+from rq.job import Job
 
 from services.synth import jobs
 from services.synth.schemas import SynthesisSpec
@@ -116,5 +117,10 @@ def test_redis_restart_under_live_workers_gives_no_false_abandonment(own_redis, 
         for proc in workers:
             stop_process(proc)
     assert status.state.value == "finished", status
-    assert status.errors == []  # no chunk was taken for abandoned
+    assert status.errors == []
     assert status.timings.chunk_s > 3 * settings.lease_s  # the chunk outlived several leases
+    # ... and was never taken for abandoned: no retry was used, it ran once.
+    chunk = Job.fetch(jobs.chunk_job_id(job_id, 0), connection=conn)
+    assert chunk.retries_left == settings.chunk_retries
+    logs = "".join((tmp_path / f"worker-{i}.log").read_text() for i in (1, 2))
+    assert logs.count(f"chunk 0/1 ({jobs.chunk_job_id(job_id, 0)})") == 1, logs[-3000:]

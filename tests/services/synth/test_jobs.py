@@ -177,3 +177,7 @@ def test_failing_chunk_is_retried_then_fails_the_job(conn, settings, work):
     retries = settings.chunk_retries
     assert [e.attempts_left for e in status.errors] == list(range(retries, -1, -1))
     assert all(e.chunk == 0 for e in status.errors) and status.failure.startswith("chunk 0: ")
+    # The errors name paths relative to the output root, never the server's own paths.
+    shown = status.failure + "".join(e.message for e in status.errors)
+    assert str(settings.output_root) not in shown and str(settings.output_root.resolve()) not in shown
+    assert "run-a" in status.failure
