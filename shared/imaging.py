@@ -28,8 +28,10 @@ decoded. Truncation: a JPEG must hold an EOI marker after its frame header
 (entropy-coded data cannot contain ``FF D9``), a PNG an IEND chunk, and
 both must decode.
 
-EXIF orientation is ignored: the pixel frame is the stored pixel grid, the
-one the header describes, so that 2D answers index the pixels as stored.
+EXIF orientation is not applied here: the pixel frame is the stored pixel
+grid, the one the header describes (training annotations index it). The
+inference service turns uploads into their display frame itself
+(``shared.orientation``).
 
 The letterbox (DESIGN "infer: POST /estimate"): the image is treated as the
 normalisation box, so the crop is the square of side ``max(w, h) * pad``
@@ -168,14 +170,22 @@ def _jpeg_frame(data: bytes) -> tuple[int, int, int]:
     raise ImageDecodeError(f"JPEG ends after {n} bytes, before its frame header", reason="truncated")
 
 
+#: cv2 flags decoding a JPEG at 1/r of its size in each axis (libjpeg's DCT scaling): r -> flag.
+_REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+            8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
 def decode_image(data: bytes, declared_type: str | None = None, *, max_pixels: int,
-                 min_side: int = 8) -> np.ndarray:
+                 min_side: int = 8, reduce: int = 1) -> np.ndarray:
     """Validate and decode uploaded JPEG or PNG bytes to a BGR image.
 
     declared_type: the upload's Content-Type, or None (see the type rule).
     max_pixels: the largest accepted width * height, checked on the header
     before decoding. min_side: the smallest accepted width and height (px).
-    Returns (H, W, 3) uint8 BGR. Raises ImageDecodeError with a reason.
+    reduce: 1, 2, 4 or 8; a JPEG is decoded at ceil(W / reduce) x
+    ceil(H / reduce) px, at a fraction of the time and memory (a PNG always
+    at full size). Returns (H, W, 3) uint8 BGR in the stored pixel grid.
+    Raises ImageDecodeError with a reason.
     """
     image_format = check_image_type(declared_type, data)
     if image_format == "jpeg":
@@ -193,11 +203,12 @@ def decode_image(data: bytes, declared_type: str | None = None, *, max_pixels: i
         raise ImageDecodeError("JPEG is truncated (no end-of-image marker)", reason="truncated")
     if image_format == "png" and data.rfind(b"IEND", 33) < 0:
         raise ImageDecodeError("PNG is truncated (no IEND chunk)", reason="truncated")
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    reduce = reduce if image_format == "jpeg" else 1
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), _REDUCED[reduce] | cv2.IMREAD_IGNORE_ORIENTATION)
     if image is None:
         raise ImageDecodeError(f"the {image_format.upper()} data cannot be decoded (corrupt or truncated)",
                                reason="undecodable")
-    if image.shape[:2] != (height, width):
+    if image.shape[:2] != (-(-height // reduce), -(-width // reduce)):
         raise ImageDecodeError(f"decoded {image.shape[1]}x{image.shape[0]} px but the header says "
                                f"{width}x{height}", reason="undecodable")
     return image

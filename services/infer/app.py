@@ -23,6 +23,7 @@ from prometheus_client import Histogram
 
 from services.common.app import build_app
 from services.common.metrics import HttpMetrics
+from services.infer.admission import Admission
 from services.infer.config import Settings, get_settings
 from services.infer.model import load_model
 from services.infer.problems import CATALOG, MAPPERS
@@ -49,6 +50,7 @@ class InferMetrics(HttpMetrics):
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: Settings = app.state.settings
     app.state.limiter = anyio.CapacityLimiter(settings.max_concurrent_inferences or os.cpu_count() or 1)
+    app.state.admission = Admission(settings.max_upload_bytes_in_flight, settings.max_decode_pixels_in_flight)
     try:
         app.state.model = await anyio.to_thread.run_sync(
             load_model, settings.model_dir, settings.intra_op_threads, settings.inter_op_threads)

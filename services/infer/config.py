@@ -27,8 +27,20 @@ class Settings(BaseSettings):
         description="Largest request body (the whole multipart body, in bytes); counted while it "
                     "arrives, larger ones are answered 413.")
     max_pixels: int = Field(
-        40_000_000, ge=64,
-        description="Largest width * height of an upload, read from its header before decoding (422).")
+        12_000_000, ge=64,
+        description="Largest width * height of an upload (a 12 MP photo), read from its header before "
+                    "decoding (422).")
+    max_png_pixels: int = Field(
+        4_000_000, ge=64, description="Largest width * height of a PNG upload, which decodes at full size (422).")
+    decode_side: int = Field(
+        1024, ge=220, description="A JPEG is decoded at 1/2, 1/4 or 1/8 size while its longer side stays at "
+                                  "least this many px.")
+    max_upload_bytes_in_flight: int = Field(
+        64 * 1024 * 1024, ge=1024, description="Request bodies being received or held at once (bytes); "
+                                                "beyond, 503 busy with Retry-After.")
+    max_decode_pixels_in_flight: int = Field(
+        16_000_000, ge=64, description="Decoded pixels of the uploads being decoded or estimated at once; "
+                                       "beyond, 503 busy with Retry-After.")
     min_side: int = Field(8, ge=1, description="Smallest accepted width and height in px (422).")
     intra_op_threads: int = Field(
         0, ge=0, description="onnxruntime threads inside one operator; 0 lets onnxruntime choose.")

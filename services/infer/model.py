@@ -20,7 +20,8 @@ import onnxruntime as ort
 
 from shared.camera import CROP_SIZE
 from shared.errors import InvalidInputError
-from shared.imaging import crop_points_to_image, decode_image, letterbox_image
+from services.infer.decoding import decode_upload
+from shared.imaging import crop_points_to_image, letterbox_image
 from shared.modelcard import INPUT_NAME, ONNX_NAME, OUTPUT_NAMES, load_model_card
 from shared.render import draw_pose_3d, draw_skeleton, tile_images
 
@@ -76,10 +77,12 @@ def load_model(model_dir: str | os.PathLike, intra_op_threads: int = 0, inter_op
 class Estimate:
     """The k best hypotheses for one uploaded image.
 
-    image: (H, W, 3) uint8 BGR, as decoded. scores: (k,) float32 softmax
+    image: (h, w, 3) uint8 BGR, as decoded (the display frame, maybe at a
+    reduced size; ``services.infer.decoding``). size: (W, H) of the upload's
+    display frame (None: the image's own size). scores: (k,) float32 softmax
     probabilities, descending. class_ids: (k,) int64 (-1 for a regression
     head). poses_3d: (k, 14, 3) float32 mm, camera frame, torso-centred.
-    poses_2d: (k, 14, 2) float64 px in the uploaded image's frame.
+    poses_2d: (k, 14, 2) float64 px in the uploaded image's display frame.
     decode_ms, model_ms: time spent decoding and in the graph.
     """
 
@@ -90,11 +93,12 @@ class Estimate:
     poses_2d: np.ndarray
     decode_ms: float
     model_ms: float
+    size: tuple[int, int] | None = None
 
     @property
     def image_size(self) -> tuple[int, int]:
-        """(width, height) of the uploaded image in px."""
-        return int(self.image.shape[1]), int(self.image.shape[0])
+        """(width, height) of the uploaded image's display frame in px."""
+        return self.size or (int(self.image.shape[1]), int(self.image.shape[0]))
 
 
 def estimate_image(model: PoseModel, image: np.ndarray, k: int, pad: float = 1.0) -> tuple[dict, float]:
@@ -126,18 +130,23 @@ def _run_graph(model: PoseModel, image: np.ndarray, k: int, pad: float) -> tuple
 
 
 def estimate_upload(model: PoseModel, data: bytes, content_type: str | None, *, k: int, pad: float,
-                    max_pixels: int, min_side: int) -> Estimate:
+                    max_pixels: int, min_side: int, max_png_pixels: int | None = None,
+                    decode_side: int = 1 << 30) -> Estimate:
     """Decode and validate uploaded bytes, then run the graph as ``estimate_image`` does.
 
     k must be in 1..top_k: the caller checks it once (``PoseModel.check_k``),
-    before the upload is read. Raises shared.errors.ImageDecodeError for a
-    refused upload (see shared.imaging).
+    before the upload is read. The limits and the decode are those of
+    ``services.infer.decoding.decode_upload`` (max_png_pixels None: max_pixels;
+    the default decode_side never reduces). 2D answers are in the full-size
+    display frame. Raises shared.errors.ImageDecodeError for a refused upload.
     """
     start = time.perf_counter()
-    image = decode_image(data, content_type, max_pixels=max_pixels, min_side=min_side)
+    decoded = decode_upload(data, content_type, max_pixels=max_pixels, min_side=min_side,
+                            max_png_pixels=max_png_pixels or max_pixels, decode_side=decode_side)
     decode_ms = (time.perf_counter() - start) * 1e3
-    result, model_ms = _run_graph(model, image, k, pad)
-    return Estimate(image=image, decode_ms=decode_ms, model_ms=model_ms, **result)
+    result, model_ms = _run_graph(model, decoded.image, k, pad)
+    result["poses_2d"] = decoded.to_full_frame(result["poses_2d"])
+    return Estimate(image=decoded.image, size=decoded.size, decode_ms=decode_ms, model_ms=model_ms, **result)
 
 
 #: Widest image part of a rendered estimate (px).

@@ -16,6 +16,7 @@ missing-image        422     no file field ``image``
 invalid-parameters   422     a query parameter (k, pad) is out of range
 invalid-input        422     another ``shared.errors.InvalidInputError`` (k over the model's top_k)
 model-not-loaded     503     the model is not loaded (yet)
+busy                 503     the bytes or pixels in flight are at their bound (``Retry-After``)
 internal-error       500     anything else (logged with its traceback)
 ===================  ======  ==========================================================
 
@@ -43,6 +44,7 @@ CATALOG = ProblemCatalog(
         "invalid-parameters": (422, "Invalid request parameters"),
         "invalid-input": (422, "Invalid input"),
         "model-not-loaded": (503, "Model not loaded"),
+        "busy": (503, "Server busy"),
         "internal-error": (500, "Internal server error"),
     },
     invalid_request="invalid-parameters", internal="internal-error", reason_member=True)
@@ -79,7 +81,10 @@ UPLOAD_PROBLEMS = {
                           errors=[{"loc": ["query", "k"], "msg": "Input should be less than or equal to 50",
                                    "type": "less_than_equal"}]),
           CATALOG.example("missing-image", "the multipart body has no field 'image'", _E, fields=[])],
-    503: [CATALOG.example("model-not-loaded", "the model is not loaded", _E)],
+    503: [CATALOG.example("model-not-loaded", "the model is not loaded", _E),
+          CATALOG.example("busy", "the server is busy: 67108864 upload bytes in flight, the bound is 67108864 "
+                          "(INFER_MAX_UPLOAD_BYTES_IN_FLIGHT); retry in 1 s", _E, budget="upload bytes",
+                          limit=67108864)],
 }
 
 

@@ -21,6 +21,7 @@ from services.common.app import app_settings
 from services.common.problems import RequestProblem, problem_responses
 from services.common.redact import public_view
 from services.infer.config import Settings
+from services.infer.decoding import decoded_pixels
 from services.infer.model import Estimate, PoseModel, estimate_upload, render_estimate
 from services.infer.problems import CATALOG, UPLOAD_PROBLEMS, with_instance
 from services.infer.schemas import EXAMPLE_ESTIMATE, EstimateResponse, Status, estimate_body
@@ -72,10 +73,17 @@ router = APIRouter()
 
 
 async def _estimate(request: Request, model: PoseModel, settings: Settings, k: int, pad: float) -> Estimate:
-    data, content_type = await read_image_part(request, settings.max_upload_bytes)
-    run = functools.partial(estimate_upload, model, data, content_type, k=k, pad=pad,
-                            max_pixels=settings.max_pixels, min_side=settings.min_side)
-    estimate = await anyio.to_thread.run_sync(run, limiter=request.app.state.limiter)
+    """Read, decode and estimate one upload, within the admission budgets (503 busy beyond them)."""
+    admission = request.app.state.admission
+    declared = request.headers.get("content-length", "")
+    reserve = min(int(declared), settings.max_upload_bytes) if declared.isdigit() else settings.max_upload_bytes
+    with admission.bytes.hold(reserve):
+        data, content_type = await read_image_part(request, settings.max_upload_bytes)
+        with admission.pixels.hold(min(settings.max_pixels, decoded_pixels(data, content_type, settings.decode_side))):
+            run = functools.partial(estimate_upload, model, data, content_type, k=k, pad=pad,
+                                    max_pixels=settings.max_pixels, min_side=settings.min_side,
+                                    max_png_pixels=settings.max_png_pixels, decode_side=settings.decode_side)
+            estimate = await anyio.to_thread.run_sync(run, limiter=request.app.state.limiter)
     request.app.state.metrics.model_latency.observe(estimate.model_ms / 1e3)
     return estimate
 
@@ -88,7 +96,8 @@ async def _estimate(request: Request, model: PoseModel, settings: Settings, k: i
 async def estimate(request: Request, model: ModelDep, settings: SettingsDep, k: CheckedK,
                    pad: PadQuery = 1.0) -> dict[str, Any]:
     """Letterbox the uploaded crop to a square around its centre (side max(w, h) * pad),
-    resize it to 220, run the model; 2D poses come back in the uploaded image's pixels."""
+    resize it to 220, run the model; 2D poses come back in the uploaded image's pixels, in its
+    display frame (a JPEG's EXIF Orientation applied, as browsers show it)."""
     start = time.perf_counter()
     result = await _estimate(request, model, settings, k, pad)
     return estimate_body(result, model.card, (time.perf_counter() - start) * 1e3)

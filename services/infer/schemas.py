@@ -32,7 +32,8 @@ class Hypothesis(BaseModel):
     pose_3d: list[Point3] = Field(min_length=NUM_JOINTS, max_length=NUM_JOINTS,
                                   description="14 joints (x, y, z) in mm, camera frame, torso-centred.")
     pose_2d: list[Point2] = Field(min_length=NUM_JOINTS, max_length=NUM_JOINTS,
-                                  description="14 joints (u, v) in px of the uploaded image.")
+                                  description="14 joints (u, v) in px of the uploaded image, in its display "
+                                              "frame: a JPEG's EXIF Orientation applied, as browsers show it.")
 
 
 class Units(BaseModel):
@@ -49,7 +50,8 @@ class TimingMs(BaseModel):
 class EstimateResponse(BaseModel):
     model: ModelInfo
     joints: list[str] = Field(min_length=NUM_JOINTS, max_length=NUM_JOINTS, description="LSP-14 joint order.")
-    image_size: list[int] = Field(min_length=2, max_length=2, description="[width, height] in px.")
+    image_size: list[int] = Field(min_length=2, max_length=2, description="[width, height] in px of the "
+                                  "display frame (EXIF Orientation applied), the frame of pose_2d.")
     hypotheses: list[Hypothesis] = Field(description="Sorted by score, best first.")
     units: Units
     timing_ms: TimingMs
