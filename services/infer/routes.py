@@ -43,7 +43,7 @@ ModelDep = Annotated[PoseModel, Depends(get_model)]
 SettingsDep = Annotated[Settings, Depends(app_settings)]
 KQuery = Annotated[int, Query(ge=1, le=MAX_TOP_K, description=(
     f"How many hypotheses to answer, 1..{MAX_TOP_K}, and at most the model card's top_k."))]
-PadQuery = Annotated[float, Query(ge=1.0, le=MAX_PAD, description=(
+PadQuery = Annotated[float, Query(ge=1.0, le=MAX_PAD, allow_inf_nan=False, description=(
     "Enlarge the letterbox square (side max(width, height)) by this factor; 1.4 suits a tight "
     f"detector box. At most {MAX_PAD}."))]
 
@@ -119,11 +119,13 @@ async def estimate_render(request: Request, model: ModelDep, settings: SettingsD
     return Response(png.tobytes(), media_type="image/png")
 
 
+@router.head("/healthz", include_in_schema=False)
 @router.get("/healthz", operation_id="healthz", response_model=Status, summary="The process is up")
 async def healthz() -> dict[str, str]:
     return {"status": "ok"}
 
 
+@router.head("/readyz", include_in_schema=False)
 @router.get("/readyz", operation_id="readyz", response_model=Status, summary="The model is loaded",
             responses=_not_loaded("/readyz"))
 async def readyz(model: ModelDep) -> dict[str, str]:

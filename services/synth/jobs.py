@@ -179,6 +179,28 @@ def mark_chunk_done(conn: redis.Redis, job_id: str, chunk: int, images: int, sec
     return int(conn.eval(_CHUNK_DONE, 2, job_key(job_id), done_key(job_id), chunk, images, seconds, ttl_s))
 
 
+#: What each source format is on disk (the loaders' rules, checked at submission).
+SOURCE_SHAPES = {
+    "bvh": "a .bvh file, or a folder holding .bvh files",
+    "h36m": "an .npz file, or a folder holding .npz files",
+    "lsp": "a folder holding joints.mat",
+    "coco": "a .json file",
+    "mpii": "a .json file",
+}
+
+
+def _has_format(fmt: str, path: Path) -> bool:
+    """Whether ``path`` has the shape of a ``fmt`` source (SOURCE_SHAPES); its contents are the worker's."""
+    if fmt == "lsp":
+        return (path / "joints.mat").is_file()
+    if fmt in ("coco", "mpii"):
+        return path.is_file() and path.suffix.lower() == ".json"
+    suffix = ".bvh" if fmt == "bvh" else ".npz"
+    if path.is_file():
+        return path.suffix.lower() == suffix
+    return path.is_dir() and next(path.rglob(f"*{suffix}"), None) is not None
+
+
 # --- paths --------------------------------------------------------------------------------------
 
 def resolve_spec_paths(spec: SynthesisSpec, settings: Settings, check_exists: bool = True
@@ -196,6 +218,8 @@ def resolve_spec_paths(spec: SynthesisSpec, settings: Settings, check_exists: bo
             path = resolve_under(settings.data_root, src.path)
             if check_exists and not path.exists():
                 raise DataSourceError(src.path, f"{src.format} source not found under the data root")
+            if check_exists and not _has_format(src.format, path):
+                raise DataSourceError(src.path, f"is not a {src.format} source: {SOURCE_SHAPES[src.format]}")
             out.append((src.format, path))
         return out
 

@@ -131,3 +131,15 @@ def test_unknown_routes_and_methods_are_problems_too(client: httpx.Client) -> No
     body = assert_problem(client.get("/nope"), 404)
     assert body["type"] == "about:blank" and body["title"] == "Not Found"
     assert_problem(client.get("/estimate"), 405)
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
+def test_pad_that_is_not_a_finite_number_is_named_so(client: httpx.Client, value: str) -> None:
+    body = assert_problem(client.post("/estimate", params={"pad": value}, files=upload(GOOD)), 422)
+    assert body["errors"][0]["loc"] == ["query", "pad"] and "finite" in body["detail"]
+
+
+@pytest.mark.parametrize("path", ["/healthz", "/readyz"])
+def test_probes_answer_head(client: httpx.Client, path: str) -> None:
+    r = client.head(path)
+    assert r.status_code == 200 and r.content == b""

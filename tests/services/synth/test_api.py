@@ -124,6 +124,20 @@ def test_missing_source_at_submit_is_refused(offline_api):
     assert body["path"] == "h36m/S1.npz"
 
 
+@pytest.mark.parametrize("where,source", [("image_sources", {"format": "coco", "path": "lsp"}),
+                                          ("image_sources", {"format": "lsp", "path": "mocap"}),
+                                          ("mocap_sources", {"format": "h36m", "path": "mocap"}),
+                                          ("mocap_sources", {"format": "bvh", "path": "lsp/joints.mat"})])
+def test_source_of_the_wrong_format_is_refused_at_submit(offline_api, where, source):
+    body = assert_problem(post(offline_api, fixture_spec(**{where: [source]})), 422, "source-not-found")
+    assert body["path"] == source["path"] and f"not a {source['format']} source" in body["detail"]
+
+
+def test_probes_answer_head(offline_api):
+    assert httpx.head(f"{offline_api}/healthz", timeout=10).status_code == 200
+    assert httpx.head(f"{offline_api}/readyz", timeout=10).status_code == 503  # no Redis behind it
+
+
 @pytest.mark.parametrize("method", ["POST", "DELETE"])
 @pytest.mark.parametrize("headers", [None, {"Authorization": "Bearer wrong"}, {"Authorization": "Basic eDp5"}],
                          ids=["no-token", "wrong-token", "not-bearer"])
