@@ -9,13 +9,17 @@ STAMP := $(VENV)/.installed
 
 setup: $(STAMP)
 
-# The project installs from pyproject.toml, editable, with every optional group
-# (dev = infer + synth + train + the test tools). torch==2.13.0 is pinned in the
-# train group (a CPU build where the machine provides one). Re-installs when
-# pyproject.toml or a requirements file (the Dockerfiles' input) changes.
-$(STAMP): pyproject.toml requirements/*.txt
+# The services' dependencies install first from the hashed lock
+# (requirements/lock/services.txt, compiled from the >= ranges of
+# requirements/synth.txt and infer.txt); then the project installs from
+# pyproject.toml, editable, with every optional group (dev = infer + synth +
+# train + the test tools), which adds torch==2.13.0 (pinned in the train group,
+# a CPU build where the machine provides one) and the test tools. Re-installs
+# when pyproject.toml, a requirements file or a lock changes.
+$(STAMP): pyproject.toml requirements/*.txt requirements/lock/*.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet --require-hashes -r requirements/lock/services.txt
 	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $@
 

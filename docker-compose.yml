@@ -10,7 +10,9 @@ x-synth-env: &synth-env
 services:
   redis:
     image: redis:7-alpine
+    # The image's entrypoint runs the server as its own unprivileged user (redis).
     command: ["redis-server", "--appendonly", "yes"]
+    restart: unless-stopped
     volumes:
       - redis:/data
     healthcheck:
@@ -24,6 +26,7 @@ services:
       context: .
       dockerfile: services/synth/Dockerfile
     command: ["uvicorn", "services.synth.api:app", "--host", "0.0.0.0", "--port", "8001"]
+    restart: unless-stopped
     environment:
       <<: *synth-env
       SYNTH_API_TOKEN: ${SYNTH_API_TOKEN:-}
@@ -36,7 +39,7 @@ services:
       redis:
         condition: service_healthy
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8001/healthz')"]
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8001/healthz', timeout=2)"]
       interval: 10s
       timeout: 3s
       retries: 5
@@ -46,18 +49,30 @@ services:
       context: .
       dockerfile: services/synth/Dockerfile
     command: ["python", "-m", "services.synth.worker"]
-    environment: *synth-env
+    restart: unless-stopped
+    environment:
+      <<: *synth-env
+      SYNTH_ALIVE_FILE: /home/app/worker.alive
     volumes:
       - data:/data
       - shards:/shards
     depends_on:
       redis:
         condition: service_healthy
+    # The worker touches SYNTH_ALIVE_FILE at each RQ heartbeat (idle: every SYNTH_MAINTENANCE_S).
+    healthcheck:
+      test: ["CMD", "python", "-m", "services.synth.worker", "--check-alive"]
+      interval: 30s
+      timeout: 10s
+      start_period: 60s
+      retries: 3
     deploy:
       replicas: 2
 
   train:
     profiles: ["train"]
+    # A one-shot job (docker compose run): never restarted; its image's HEALTHCHECK covers a long fit.
+    restart: "no"
     build:
       context: .
       dockerfile: services/train/Dockerfile
@@ -72,6 +87,7 @@ services:
       context: .
       dockerfile: services/infer/Dockerfile
     command: ["uvicorn", "services.infer.app:app", "--host", "0.0.0.0", "--port", "8000"]
+    restart: unless-stopped
     environment:
       INFER_MODEL_DIR: ${INFER_MODEL_DIR:-/app/models/default}
       INFER_INTRA_OP_THREADS: ${INFER_INTRA_OP_THREADS:-2}
@@ -80,7 +96,7 @@ services:
     volumes:
       - models:/models
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz')"]
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=2)"]
       interval: 10s
       timeout: 3s
       retries: 5

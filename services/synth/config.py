@@ -52,12 +52,21 @@ class Settings(BaseSettings):
                                 "lease is 3 heartbeats old is abandoned and re-enqueued.")
     maintenance_s: int = Field(30, ge=1, description="How often an idle worker looks for abandoned chunks.")
     cache_size: int = Field(2, ge=1, description="Source sets whose pool and library a worker keeps loaded.")
+    alive_file: Path | None = Field(
+        None, description="When set, a worker touches this file at each of its RQ heartbeats; "
+                          "'python -m services.synth.worker --check-alive' (the container healthcheck) "
+                          "reads its age.")
 
     @field_validator("api_token", mode="before")
     @classmethod
     def _empty_token_is_none(cls, value: object) -> object:
         # Compose passes SYNTH_API_TOKEN=${SYNTH_API_TOKEN:-}: empty means "no token", not "the empty token".
         return None if value == "" else value
+
+    @property
+    def alive_s(self) -> int:
+        """Age of ``alive_file`` past which a worker counts as not alive (two idle heartbeat periods)."""
+        return 2 * (self.maintenance_s + 15)
 
     @property
     def lease_s(self) -> int:

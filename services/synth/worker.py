@@ -37,6 +37,7 @@ import argparse
 import logging
 import threading
 import time
+from pathlib import Path
 
 import redis
 from rq import Queue, SimpleWorker
@@ -55,10 +56,19 @@ class SynthWorker(SimpleWorker):
     lease_s: how long a lease lasts without a refresh.
     """
 
-    def __init__(self, *args, heartbeat_s: float, lease_s: int, **kwargs) -> None:
+    def __init__(self, *args, heartbeat_s: float, lease_s: int, alive_file: Path | None = None,
+                 **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.heartbeat_s = heartbeat_s
         self.lease_s = lease_s
+        self.alive_file = alive_file
+
+    def heartbeat(self, timeout: int | None = None, pipeline=None) -> None:
+        # RQ's own worker heartbeat (idle: every dequeue timeout; busy: every job check);
+        # the alive file's age is what the container healthcheck reads.
+        super().heartbeat(timeout, pipeline)
+        if self.alive_file is not None:
+            self.alive_file.touch()
 
     def get_heartbeat_ttl(self, job: Job, working_time: float = 0.0) -> int:
         # The lease of a running chunk; the heartbeat thread keeps it fresh.
@@ -107,7 +117,7 @@ def build_worker(settings: Settings, connection: redis.Redis, name: str | None =
     chunks.INPUTS.maxsize = settings.cache_size
     return SynthWorker(
         [settings.queue], connection=connection, name=name,
-        heartbeat_s=settings.heartbeat_s, lease_s=settings.lease_s,
+        heartbeat_s=settings.heartbeat_s, lease_s=settings.lease_s, alive_file=settings.alive_file,
         job_monitoring_interval=max(1, round(settings.heartbeat_s)),
         maintenance_interval=settings.maintenance_s,
         # An idle worker wakes from its blocking dequeue every worker_ttl - 15 s
@@ -130,14 +140,32 @@ def wait_for_redis(connection: redis.Redis, timeout_s: float = 30.0) -> None:
             time.sleep(1.0)
 
 
+def check_alive(settings: Settings) -> int:
+    """Exit status of the healthcheck: 0 when SYNTH_ALIVE_FILE was touched within ``alive_s``."""
+    if settings.alive_file is None:
+        print("SYNTH_ALIVE_FILE is not set")
+        return 1
+    try:
+        age = time.time() - settings.alive_file.stat().st_mtime
+    except OSError as e:
+        print(f"no heartbeat yet: {e.strerror}")
+        return 1
+    print(f"last heartbeat {age:.0f} s ago (at most {settings.alive_s} s)")
+    return 0 if age <= settings.alive_s else 1
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m services.synth.worker", description=__doc__.split("\n")[0])
     parser.add_argument("--burst", action="store_true", help="quit when the queue is empty")
+    parser.add_argument("--check-alive", action="store_true",
+                        help="exit 0 when this container's worker heartbeat is recent (the healthcheck)")
     parser.add_argument("--name", help="worker name (default: random)")
     parser.add_argument("--log-level", default="INFO")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     settings = get_settings()
+    if args.check_alive:
+        raise SystemExit(check_alive(settings))
     settings.output_root.mkdir(parents=True, exist_ok=True)
     connection = redis.Redis.from_url(settings.redis_url)
     wait_for_redis(connection)

@@ -154,3 +154,20 @@ def test_symlink_inside_the_data_root_keeps_working(conn, settings, work):
     job_id = submit(conn, settings, image_sources=[{"format": "lsp", "path": "linked_lsp"}])
     work()
     assert state_of(conn, job_id) is JobState.finished
+
+
+def test_alive_file_is_the_worker_healthcheck(synth_env, tmp_path):
+    env = {**synth_env, "SYNTH_ALIVE_FILE": str(tmp_path / "worker.alive")}
+    check = [sys.executable, "-m", "services.synth.worker", "--check-alive"]
+    r = subprocess.run(check, cwd=REPO, env={**os.environ, **env}, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "no heartbeat yet" in r.stdout
+    proc = start_worker(env, tmp_path / "worker.log")
+    try:
+        wait_for(lambda: (tmp_path / "worker.alive").exists(), 60, "the worker's first heartbeat")
+        r = subprocess.run(check, cwd=REPO, env={**os.environ, **env}, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stdout
+    finally:
+        stop_process(proc)
+    os.utime(tmp_path / "worker.alive", (0, 0))  # a heartbeat long ago: not alive
+    r = subprocess.run(check, cwd=REPO, env={**os.environ, **env}, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1
