@@ -49,25 +49,39 @@ def reduction(width: int, height: int, decode_side: int) -> int:
     return next((r for r in (8, 4, 2) if side / r >= decode_side), 1)
 
 
+def check_header(data: bytes, content_type: str | None, *, max_pixels: int, max_png_pixels: int,
+                 min_side: int) -> tuple[str, int, int]:
+    """(format, width, height) of an upload from its header, once its type, sides and pixel count pass the
+    limits (ImageDecodeError otherwise). Decodes no pixel."""
+    image_format = check_image_type(content_type, data)
+    width, height = read_image_size(data, image_format)
+    if width < min_side or height < min_side:
+        raise ImageDecodeError(f"the image is {width}x{height} px; at least {min_side} px a side is needed",
+                               reason="too_small", width=width, height=height, min_side=min_side)
+    limit, what = (max_png_pixels, "the PNG limit") if image_format == "png" else (max_pixels, "the limit")
+    limit = min(limit, max_pixels)
+    if width * height > limit:
+        raise ImageDecodeError(f"the image is {width}x{height} = {width * height} px, over {what} of {limit} px",
+                               reason="too_many_pixels", width=width, height=height, max_pixels=limit)
+    return image_format, width, height
+
+
 def decode_upload(data: bytes, content_type: str | None, *, max_pixels: int, max_png_pixels: int,
                   min_side: int, decode_side: int) -> Decoded:
     """Validate and decode an upload under the service's limits (ImageDecodeError when refused)."""
-    image_format = check_image_type(content_type, data)
-    width, height = read_image_size(data, image_format)
-    if image_format == "png" and width * height > max_png_pixels and width * height <= max_pixels:
-        raise ImageDecodeError(f"the PNG is {width}x{height} = {width * height} px, over the PNG limit of "
-                               f"{max_png_pixels} px; send a JPEG or a smaller crop", reason="too_many_pixels",
-                               width=width, height=height, max_pixels=max_png_pixels)
+    image_format, width, height = check_header(data, content_type, max_pixels=max_pixels,
+                                               max_png_pixels=max_png_pixels, min_side=min_side)
     r = reduction(width, height, decode_side) if image_format == "jpeg" else 1
     image = decode_image(data, content_type, max_pixels=max_pixels, min_side=min_side, reduce=r)
     orientation = jpeg_orientation(data) if image_format == "jpeg" else 1
     return Decoded(orient_image(image, orientation), oriented_size(width, height, orientation))
 
 
-def decoded_pixels(data: bytes, content_type: str | None, decode_side: int) -> int:
-    """How many pixels decoding ``data`` will produce, from its header only (ImageDecodeError when the
-    type or header is refused, as the decode itself would)."""
-    image_format = check_image_type(content_type, data)
-    width, height = read_image_size(data, image_format)
+def decoded_pixels(data: bytes, content_type: str | None, *, max_pixels: int, max_png_pixels: int,
+                   min_side: int, decode_side: int) -> int:
+    """How many pixels decoding ``data`` will produce, from its header only; an upload over the limits
+    raises ImageDecodeError here, before it holds any of the decode budget."""
+    image_format, width, height = check_header(data, content_type, max_pixels=max_pixels,
+                                               max_png_pixels=max_png_pixels, min_side=min_side)
     r = reduction(width, height, decode_side) if image_format == "jpeg" else 1
     return -(-width // r) * -(-height // r)

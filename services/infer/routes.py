@@ -79,7 +79,9 @@ async def _estimate(request: Request, model: PoseModel, settings: Settings, k: i
     reserve = min(int(declared), settings.max_upload_bytes) if declared.isdigit() else settings.max_upload_bytes
     with admission.bytes.hold(reserve):
         data, content_type = await read_image_part(request, settings.max_upload_bytes)
-        with admission.pixels.hold(min(settings.max_pixels, decoded_pixels(data, content_type, settings.decode_side))):
+        pixels = decoded_pixels(data, content_type, max_pixels=settings.max_pixels, min_side=settings.min_side,
+                                max_png_pixels=settings.max_png_pixels, decode_side=settings.decode_side)
+        with admission.pixels.hold(pixels):
             run = functools.partial(estimate_upload, model, data, content_type, k=k, pad=pad,
                                     max_pixels=settings.max_pixels, min_side=settings.min_side,
                                     max_png_pixels=settings.max_png_pixels, decode_side=settings.decode_side)

@@ -47,13 +47,11 @@ def test_a_huge_flat_png_is_refused_from_its_header(default_server: str) -> None
     assert len(data) < 300_000  # small on the wire, 119 MB once decoded
     r = httpx.post(f"{default_server}/estimate", files=upload(data), timeout=30)
     body = assert_problem(r, 422)
-    assert body["reason"] == "too_many_pixels" and body["max_pixels"] == 12_000_000
     # A PNG decodes at full size: its own, lower limit.
-    r = httpx.post(f"{default_server}/estimate", files=upload(encode(uniform(2500, 2000, (90, 120, 150)))),
-                   timeout=30)
-    body = assert_problem(r, 422)
-    assert body["reason"] == "too_many_pixels" and body["max_pixels"] == 4_000_000
-    assert "PNG" in body["detail"]
+    assert body["reason"] == "too_many_pixels" and body["max_pixels"] == 4_000_000 and "PNG" in body["detail"]
+    jpeg = encode(uniform(5000, 3000, (90, 120, 150)), ".jpg")  # 15 MP
+    body = assert_problem(httpx.post(f"{default_server}/estimate", files=upload(jpeg, "image/jpeg"), timeout=30), 422)
+    assert body["reason"] == "too_many_pixels" and body["max_pixels"] == 12_000_000
 
 
 def test_a_12_mp_jpeg_is_decoded_reduced_and_answered_in_its_own_frame(default_server: str) -> None:

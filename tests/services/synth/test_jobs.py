@@ -11,7 +11,6 @@ from redis.backoff import NoBackoff
 from redis.retry import Retry
 from rq import Queue
 from rq.job import Job
-from rq.job import JobStatus as RqStatus
 
 from services.synth import chunks, jobs
 from services.synth.schemas import ImageSource, JobState, MocapSource, SynthesisSpec
