@@ -1,8 +1,9 @@
 """Synthesis jobs, the API side: submission, status, listing, cancellation, job state in Redis.
 
 The worker side (the RQ chunk function, its failure callback and the input
-cache) is ``services.synth.chunks``. This module names it by import path
-only, so the API never imports the synthesis engine (or its numba kernels).
+cache) is ``services.synth.chunks``. The API side names it by import path
+only (``services.synth.feed``), so the API never imports the synthesis engine
+(or its numba kernels).
 
 A job of ``total = num_poses * views_per_pose`` images is split into chunks
 of one shard each, fed to the ``synth`` RQ queue a window at a time
@@ -119,6 +120,7 @@ return redis.call('BITCOUNT', KEYS[2])
 # KEYS: claim, job hash, recent list, cursor, feeding set. ARGV: job id, deadline (ms, Redis clock),
 # ttl, now, spec, total, num_chunks. Claims the output and creates the job, or does nothing.
 _SUBMIT = """
+redis.replicate_commands()  -- Redis 5 and 6: writes after TIME (a no-op from Redis 7)
 local t = redis.call('TIME')
 if tonumber(t[1]) * 1000 + math.floor(tonumber(t[2]) / 1000) > tonumber(ARGV[2]) then return {'late'} end
 local owner = redis.call('GET', KEYS[1])
