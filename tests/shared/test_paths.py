@@ -7,7 +7,7 @@ import os
 import pytest
 
 from shared.errors import PathOutsideRootError
-from shared.paths import resolve_under
+from shared.paths import check_tree_under, resolve_under
 
 
 @pytest.fixture
@@ -77,3 +77,21 @@ def test_overlong_component_is_refused_not_an_os_error(tmp_path):
     with pytest.raises(PathOutsideRootError) as err:
         resolve_under(tmp_path, "a/" + "x" * 300)
     assert err.value.fields["reason"] == "name too long"
+
+
+def test_check_tree_under_walks_symlinks_inside_and_refuses_those_out(tmp_path):
+    root = tmp_path / "root"
+    (root / "src" / "images").mkdir(parents=True)
+    (root / "src" / "images" / "a.jpg").write_bytes(b"x")
+    (root / "src" / "joints.mat").write_bytes(b"x")
+    (root / "other").mkdir()
+    (root / "other" / "b.jpg").write_bytes(b"x")
+    os.symlink(root / "other", root / "src" / "more")  # inside the root: walked
+    # top, images, a.jpg, joints.mat, more, b.jpg
+    assert check_tree_under(root, root / "src") == 6
+    assert check_tree_under(root, root / "missing") == 0
+    (tmp_path / "outside").mkdir()
+    os.symlink(tmp_path / "outside", root / "src" / "images" / "escape")
+    with pytest.raises(PathOutsideRootError) as err:
+        check_tree_under(root, root / "src")
+    assert err.value.fields["path"] == "src/images/escape" and str(tmp_path) not in err.value.message

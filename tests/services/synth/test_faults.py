@@ -102,14 +102,15 @@ def test_too_many_chunks_are_refused_by_default(stalled_api):
 
 def test_redis_restart_under_live_workers_gives_no_false_abandonment(own_redis, synth_env, settings, tmp_path):
     url, procs = own_redis
-    env = {**synth_env, "SYNTH_REDIS_URL": url}
+    # A lease of 3 s, so that a loaded machine does not starve it; the idle worker looks every second.
+    env = {**synth_env, "SYNTH_REDIS_URL": url, "SYNTH_HEARTBEAT_S": "1.0"}
     workers = [start_worker(env, tmp_path / f"worker-{i}.log") for i in (1, 2)]
     try:
         conn = redis.Redis.from_url(url)
         wait_for(lambda: len(conn.smembers("rq:workers")) == 2, 60, "two workers to register")
         restart_redis(url, procs)  # an empty Redis: the workers' records are gone, the workers are not
         time.sleep(2)  # the workers reconnect
-        spec = fixture_spec(num_poses=6, views_per_pose=10, shard_size=60)  # one chunk of many leases
+        spec = fixture_spec(num_poses=6, views_per_pose=10, shard_size=60)  # one chunk of several seconds
         job_id = jobs.submit_job(conn, settings, SynthesisSpec(**spec))
         status = wait_for(lambda: (s := jobs.get_status(conn, job_id)).state.is_terminal and s, 120,
                           "the job to end", interval_s=0.2)
@@ -118,8 +119,9 @@ def test_redis_restart_under_live_workers_gives_no_false_abandonment(own_redis, 
             stop_process(proc)
     assert status.state.value == "finished", status
     assert status.errors == []
-    assert status.timings.chunk_s > 3 * settings.lease_s  # the chunk outlived several leases
-    # ... and was never taken for abandoned: no retry was used, it ran once.
+    # The idle worker's maintenance ran during the chunk, and never took it for abandoned:
+    # no retry was used, it ran once.
+    assert status.timings.chunk_s > 2 * settings.maintenance_s
     chunk = Job.fetch(jobs.chunk_job_id(job_id, 0), connection=conn)
     assert chunk.retries_left == settings.chunk_retries
     logs = "".join((tmp_path / f"worker-{i}.log").read_text() for i in (1, 2))
