@@ -19,7 +19,9 @@ from fastapi import APIRouter, Depends, Query, Request, Response
 
 from services.common.app import app_settings
 from services.common.problems import RequestProblem, problem_responses
+from services.common.redact import public_view
 from services.infer.config import Settings
+from services.infer.decoding import decoded_pixels
 from services.infer.model import Estimate, PoseModel, estimate_upload, render_estimate
 from services.infer.problems import CATALOG, UPLOAD_PROBLEMS, with_instance
 from services.infer.schemas import EXAMPLE_ESTIMATE, EstimateResponse, Status, estimate_body
@@ -41,7 +43,7 @@ ModelDep = Annotated[PoseModel, Depends(get_model)]
 SettingsDep = Annotated[Settings, Depends(app_settings)]
 KQuery = Annotated[int, Query(ge=1, le=MAX_TOP_K, description=(
     f"How many hypotheses to answer, 1..{MAX_TOP_K}, and at most the model card's top_k."))]
-PadQuery = Annotated[float, Query(ge=1.0, le=MAX_PAD, description=(
+PadQuery = Annotated[float, Query(ge=1.0, le=MAX_PAD, allow_inf_nan=False, description=(
     "Enlarge the letterbox square (side max(width, height)) by this factor; 1.4 suits a tight "
     f"detector box. At most {MAX_PAD}."))]
 
@@ -71,10 +73,19 @@ router = APIRouter()
 
 
 async def _estimate(request: Request, model: PoseModel, settings: Settings, k: int, pad: float) -> Estimate:
-    data, content_type = await read_image_part(request, settings.max_upload_bytes)
-    run = functools.partial(estimate_upload, model, data, content_type, k=k, pad=pad,
-                            max_pixels=settings.max_pixels, min_side=settings.min_side)
-    estimate = await anyio.to_thread.run_sync(run, limiter=request.app.state.limiter)
+    """Read, decode and estimate one upload, within the admission budgets (503 busy beyond them)."""
+    admission = request.app.state.admission
+    declared = request.headers.get("content-length", "")
+    reserve = min(int(declared), settings.max_upload_bytes) if declared.isdigit() else settings.max_upload_bytes
+    with admission.bytes.hold(reserve):
+        data, content_type = await read_image_part(request, settings.max_upload_bytes)
+        pixels = decoded_pixels(data, content_type, max_pixels=settings.max_pixels, min_side=settings.min_side,
+                                max_png_pixels=settings.max_png_pixels, decode_side=settings.decode_side)
+        with admission.pixels.hold(pixels):
+            run = functools.partial(estimate_upload, model, data, content_type, k=k, pad=pad,
+                                    max_pixels=settings.max_pixels, min_side=settings.min_side,
+                                    max_png_pixels=settings.max_png_pixels, decode_side=settings.decode_side)
+            estimate = await anyio.to_thread.run_sync(run, limiter=request.app.state.limiter)
     request.app.state.metrics.model_latency.observe(estimate.model_ms / 1e3)
     return estimate
 
@@ -87,7 +98,8 @@ async def _estimate(request: Request, model: PoseModel, settings: Settings, k: i
 async def estimate(request: Request, model: ModelDep, settings: SettingsDep, k: CheckedK,
                    pad: PadQuery = 1.0) -> dict[str, Any]:
     """Letterbox the uploaded crop to a square around its centre (side max(w, h) * pad),
-    resize it to 220, run the model; 2D poses come back in the uploaded image's pixels."""
+    resize it to 220, run the model; 2D poses come back in the uploaded image's pixels, in its
+    display frame (a JPEG's EXIF Orientation applied, as browsers show it)."""
     start = time.perf_counter()
     result = await _estimate(request, model, settings, k, pad)
     return estimate_body(result, model.card, (time.perf_counter() - start) * 1e3)
@@ -109,11 +121,13 @@ async def estimate_render(request: Request, model: ModelDep, settings: SettingsD
     return Response(png.tobytes(), media_type="image/png")
 
 
+@router.head("/healthz", include_in_schema=False)
 @router.get("/healthz", operation_id="healthz", response_model=Status, summary="The process is up")
 async def healthz() -> dict[str, str]:
     return {"status": "ok"}
 
 
+@router.head("/readyz", include_in_schema=False)
 @router.get("/readyz", operation_id="readyz", response_model=Status, summary="The model is loaded",
             responses=_not_loaded("/readyz"))
 async def readyz(model: ModelDep) -> dict[str, str]:
@@ -123,8 +137,9 @@ async def readyz(model: ModelDep) -> dict[str, str]:
 @router.get("/model", operation_id="model_card", response_model=dict[str, Any], summary="The model card",
             responses=_not_loaded("/model"))
 async def model_card(model: ModelDep) -> dict[str, Any]:
-    """The model card (model.json) of the loaded model, as checked against its graph."""
-    return model.card
+    """The model card (model.json) of the loaded model, as checked against its graph; command lines are
+    left out and host paths cut to their last component."""
+    return public_view(model.card)
 
 
 @router.get("/metrics", operation_id="metrics", response_class=Response, summary="Prometheus metrics",

@@ -19,14 +19,17 @@ from rq import get_current_job
 from rq.exceptions import AbandonedJobError
 from rq.job import Job
 
+from services.common.redact import redact_paths
 from services.synth.config import Settings, get_settings
-from services.synth.jobs import (drop_queued_chunks, job_key, mark_chunk_done, record_error, resolve_spec_paths,
-                                 transition)
+from services.synth.feed import drop_queued_chunks, feed
+from services.synth.jobs import job_key, mark_chunk_done, record_error, resolve_spec_paths, transition
 from services.synth.schemas import JobState, SynthesisSpec
 from shared.errors import DataSourceError, InvalidInputError
 from shared.matching import build_index
+from shared.paths import check_tree_under
 from shared.mocap import build_library
 from shared.shards import SHARD_SUFFIX, TMP_MARK, chunk_range, code_version, shard_name, write_manifest
+from shared.sources import _image_folders as image_folders  # the json readers' own search rule
 from shared.sources import load_pool
 from shared.synthesis import write_shard
 
@@ -43,6 +46,8 @@ class InputCache:
 
     def __init__(self, maxsize: int = 2) -> None:
         self.maxsize = maxsize
+        #: When set, every source is checked to lie wholly under it before it is loaded.
+        self.root: Path | None = None
         self._items: OrderedDict[tuple, object] = OrderedDict()
         self.loads: Counter[str] = Counter()
 
@@ -60,11 +65,26 @@ class InputCache:
             self._items.popitem(last=False)
         return value
 
+    def check(self, sources: list[tuple[str, Path]]) -> None:
+        """Every file a loader may open for ``sources`` resolves under the root (PathOutsideRootError)."""
+        if self.root is None:
+            return
+        for fmt, path in sources:
+            folders = [path]
+            if fmt in ("coco", "mpii") and path.is_file():  # the image folders the json readers search
+                folders = [path, *image_folders(path, None)]
+            for folder in folders:
+                check_tree_under(self.root, folder)
+
     def library(self, sources: list[tuple[str, Path]]):
-        return self.get("library", tuple((f, str(p)) for f, p in sources), lambda: build_library(sources))
+        def load():
+            self.check(sources)
+            return build_library(sources)
+        return self.get("library", tuple((f, str(p)) for f, p in sources), load)
 
     def index(self, sources: list[tuple[str, Path]], mirror: bool, max_images: int | None):
         def load():
+            self.check(sources)
             return build_index(load_pool(sources, mirror=mirror, max_images=max_images))
         return self.get("index", (tuple((f, str(p)) for f, p in sources), mirror, max_images), load)
 
@@ -101,6 +121,7 @@ def run_chunk(job_id: str, chunk: int) -> dict:
     spec = SynthesisSpec.model_validate_json(h[0])
     total, num_chunks = int(h[1]), int(h[2])
     mocap, images, output = resolve_spec_paths(spec, settings)
+    INPUTS.root = settings.data_root
     library = INPUTS.library(mocap)
     index = INPUTS.index(images, spec.mirror, spec.max_images)
 
@@ -109,6 +130,7 @@ def run_chunk(job_id: str, chunk: int) -> dict:
     count = write_shard(path, library, index, spec.seed, spec.num_poses, spec.views_per_pose, start, stop)
     seconds = time.time() - t0
     done = mark_chunk_done(conn, job_id, chunk, count, seconds, settings.job_ttl_s)
+    feed(conn, settings, job_id)
     if done == num_chunks:
         finalise_job(conn, job_id, settings, output,
                      inputs={"library_poses": len(library), "pool_entries": len(index.pool)})
@@ -166,7 +188,9 @@ def on_chunk_failure(job: Job, connection: redis.Redis, exc_type, exc_value, tb)
         if isinstance(exc_value, AbandonedJobError):
             message = "worker died while running the chunk (abandoned)"
         else:
-            message = f"{exc_type.__name__}: {exc_value}"
+            settings = get_settings()
+            message = redact_paths(f"{exc_type.__name__}: {exc_value}", [settings.data_root.resolve(),
+                                   settings.output_root.resolve(), settings.data_root, settings.output_root])
         record_error(connection, job_id, chunk, message, attempts_left, get_settings().job_ttl_s)
         if attempts_left == 0:
             state = transition(connection, job_id, JobState.failed, (JobState.queued, JobState.running),

@@ -6,7 +6,7 @@ so the pose library and the matcher-ready 2D pool that a chunk loads stay in
 and indexing the pool is the slow part, and it happens once per worker and
 source set, not once per chunk.
 
-Running in-process loses the forking worker's supervision, so two things are
+Running in-process loses the forking worker's supervision, so these are
 added back:
 
 - a heartbeat thread refreshes the chunk's lease in RQ's StartedJobRegistry
@@ -14,13 +14,18 @@ added back:
   heartbeats long. A worker that dies (SIGKILL, lost host) stops refreshing,
   and its chunk counts as abandoned soon after, instead of after RQ's
   default of the job timeout plus a minute;
-- the periodic maintenance, which every worker runs (one at a time, under
-  RQ's lock), first expires at once the leases held by workers that are known
-  to be dead (their RQ worker record is gone, or they ran on this host under
-  a pid that no longer exists), then lets RQ's own StartedJobRegistry cleanup
-  retry each abandoned chunk (``Retry(max=SYNTH_CHUNK_RETRIES)``) or fail it.
-  A new worker runs the maintenance when it starts, so restarting a killed
-  worker recovers its chunk immediately.
+- a lease is judged by its own heartbeat only: RQ's StartedJobRegistry
+  cleanup, which the periodic maintenance runs (one worker at a time, under
+  RQ's lock), retries each chunk whose lease has run out
+  (``Retry(max=SYNTH_CHUNK_RETRIES)``) or fails it. Worker records (hostname,
+  pid) are never taken as evidence of death: Redis may lose them (a restart
+  without persistence) while the worker lives, and a restarted container may
+  reuse its predecessor's hostname and pid. A killed worker's chunk is
+  therefore run again within one lease plus one maintenance interval of the
+  kill (``SYNTH_HEARTBEAT_S`` x 3 + ``SYNTH_MAINTENANCE_S``), by whichever
+  worker runs the maintenance first, a restarted one included;
+- the maintenance also feeds every job whose chunks are not all enqueued yet
+  (``services.synth.feed``), in case the feed after its submission was lost.
 
 A chunk that raises is recorded in the job status by the failure callback
 and retried by RQ; the worker itself carries on with the next chunk.
@@ -30,18 +35,15 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
-import socket
 import threading
 import time
+from pathlib import Path
 
 import redis
 from rq import Queue, SimpleWorker
-from rq.executions import Execution
 from rq.job import Job
-from rq.registry import StartedJobRegistry
 
-from services.synth import chunks
+from services.synth import chunks, feed
 from services.synth.config import Settings, get_settings
 
 log = logging.getLogger(__name__)
@@ -54,10 +56,19 @@ class SynthWorker(SimpleWorker):
     lease_s: how long a lease lasts without a refresh.
     """
 
-    def __init__(self, *args, heartbeat_s: float, lease_s: int, **kwargs) -> None:
+    def __init__(self, *args, heartbeat_s: float, lease_s: int, alive_file: Path | None = None,
+                 **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.heartbeat_s = heartbeat_s
         self.lease_s = lease_s
+        self.alive_file = alive_file
+
+    def heartbeat(self, timeout: int | None = None, pipeline=None) -> None:
+        # RQ's own worker heartbeat (idle: every dequeue timeout; busy: every job check);
+        # the alive file's age is what the container healthcheck reads.
+        super().heartbeat(timeout, pipeline)
+        if self.alive_file is not None:
+            self.alive_file.touch()
 
     def get_heartbeat_ttl(self, job: Job, working_time: float = 0.0) -> int:
         # The lease of a running chunk; the heartbeat thread keeps it fresh.
@@ -94,51 +105,11 @@ class SynthWorker(SimpleWorker):
                                                        exception_handler=self._pubsub_exception_handler)
 
     def run_maintenance_tasks(self) -> None:
-        for queue in self.queues:
-            try:
-                n = expire_dead_leases(queue, self.hostname)
-                if n:
-                    log.warning("worker %s: %d chunk(s) of dead workers are re-enqueued", self.name, n)
-                    StartedJobRegistry(queue=queue).cleanup(exception_handlers=self._exc_handlers)
-            except redis.RedisError as e:
-                log.warning("worker %s: dead-lease check failed: %s", self.name, e)
-        super().run_maintenance_tasks()
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def expire_dead_leases(queue: Queue, hostname: str | None = None) -> int:
-    """Expire now the StartedJobRegistry entries of workers known to be dead.
-
-    A worker is known dead when its RQ worker hash is gone, or when it ran on
-    ``hostname`` (this host) and its pid no longer exists. Entries of live or
-    unknown workers are left to their lease. Returns how many were expired;
-    RQ's ``StartedJobRegistry.cleanup`` then retries or fails those chunks.
-    """
-    conn = queue.connection
-    registry = StartedJobRegistry(queue=queue)
-    hostname = hostname or socket.gethostname()
-    expired = 0
-    for job_id, execution_id in registry.get_job_and_execution_ids(cleanup=False):
         try:
-            execution = Execution.fetch(execution_id, job_id, connection=conn)
-        except ValueError:
-            continue  # its hash expired with the lease: the regular cleanup handles it
-        host, pid = conn.hmget(SimpleWorker.redis_worker_namespace_prefix + execution.worker_name,
-                               "hostname", "pid")
-        dead = host is None or (host.decode() == hostname and pid is not None and not _pid_alive(int(pid)))
-        if dead:
-            conn.zadd(registry.key, {execution.composite_key: 0}, xx=True)
-            expired += 1
-    return expired
+            feed.feed_all(self.connection, get_settings())
+        except redis.RedisError as e:
+            log.warning("worker %s: feeding jobs failed: %s", self.name, e)
+        super().run_maintenance_tasks()
 
 
 def build_worker(settings: Settings, connection: redis.Redis, name: str | None = None) -> SynthWorker:
@@ -146,7 +117,7 @@ def build_worker(settings: Settings, connection: redis.Redis, name: str | None =
     chunks.INPUTS.maxsize = settings.cache_size
     return SynthWorker(
         [settings.queue], connection=connection, name=name,
-        heartbeat_s=settings.heartbeat_s, lease_s=settings.lease_s,
+        heartbeat_s=settings.heartbeat_s, lease_s=settings.lease_s, alive_file=settings.alive_file,
         job_monitoring_interval=max(1, round(settings.heartbeat_s)),
         maintenance_interval=settings.maintenance_s,
         # An idle worker wakes from its blocking dequeue every worker_ttl - 15 s
@@ -169,14 +140,32 @@ def wait_for_redis(connection: redis.Redis, timeout_s: float = 30.0) -> None:
             time.sleep(1.0)
 
 
+def check_alive(settings: Settings) -> int:
+    """Exit status of the healthcheck: 0 when SYNTH_ALIVE_FILE was touched within ``alive_s``."""
+    if settings.alive_file is None:
+        print("SYNTH_ALIVE_FILE is not set")
+        return 1
+    try:
+        age = time.time() - settings.alive_file.stat().st_mtime
+    except OSError as e:
+        print(f"no heartbeat yet: {e.strerror}")
+        return 1
+    print(f"last heartbeat {age:.0f} s ago (at most {settings.alive_s} s)")
+    return 0 if age <= settings.alive_s else 1
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m services.synth.worker", description=__doc__.split("\n")[0])
     parser.add_argument("--burst", action="store_true", help="quit when the queue is empty")
+    parser.add_argument("--check-alive", action="store_true",
+                        help="exit 0 when this container's worker heartbeat is recent (the healthcheck)")
     parser.add_argument("--name", help="worker name (default: random)")
     parser.add_argument("--log-level", default="INFO")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     settings = get_settings()
+    if args.check_alive:
+        raise SystemExit(check_alive(settings))
     settings.output_root.mkdir(parents=True, exist_ok=True)
     connection = redis.Redis.from_url(settings.redis_url)
     wait_for_redis(connection)

@@ -11,7 +11,6 @@ from redis.backoff import NoBackoff
 from redis.retry import Retry
 from rq import Queue
 from rq.job import Job
-from rq.job import JobStatus as RqStatus
 
 from services.synth import chunks, jobs
 from services.synth.schemas import ImageSource, JobState, MocapSource, SynthesisSpec
@@ -136,10 +135,9 @@ def test_finalising_twice_changes_nothing(conn, settings, work):
 def test_cancelled_job_runs_no_more_chunks(conn, settings, work):
     job_id, _ = submit(conn, settings)
     chunks.run_chunk(job_id, 0)
-    status = jobs.cancel_job(conn, settings, job_id)
-    assert status.state is JobState.cancelled and status.shards == ["shard-00000.tar"]
-    assert [Job.fetch(jobs.chunk_job_id(job_id, c), connection=conn).get_status() for c in (1, 2)] \
-        == [RqStatus.CANCELED] * 2
+    status, cancelled_now = jobs.cancel_job(conn, settings, job_id)
+    assert cancelled_now and status.state is JobState.cancelled and status.shards == ["shard-00000.tar"]
+    assert [Job.exists(jobs.chunk_job_id(job_id, c), connection=conn) for c in (1, 2)] == [False] * 2
     assert chunks.run_chunk(job_id, 1) == {"skipped": "cancelled"}  # a chunk that raced the cancel
     work()
     assert [p.name for p in list_shards(settings.output_root / "run-a")] == ["shard-00000.tar"]
@@ -178,3 +176,7 @@ def test_failing_chunk_is_retried_then_fails_the_job(conn, settings, work):
     retries = settings.chunk_retries
     assert [e.attempts_left for e in status.errors] == list(range(retries, -1, -1))
     assert all(e.chunk == 0 for e in status.errors) and status.failure.startswith("chunk 0: ")
+    # The errors name paths relative to the output root, never the server's own paths.
+    shown = status.failure + "".join(e.message for e in status.errors)
+    assert str(settings.output_root) not in shown and str(settings.output_root.resolve()) not in shown
+    assert "run-a" in status.failure
