@@ -52,7 +52,7 @@ services:
     restart: unless-stopped
     environment:
       <<: *synth-env
-      SYNTH_ALIVE_FILE: /home/app/worker.alive
+      SYNTH_ALIVE_FILE: /var/lib/app/worker.alive
     volumes:
       - data:/data
       - shards:/shards

@@ -208,7 +208,7 @@ def read_lsp_annotations(folder: str | os.PathLike) -> Annotations:
     return Annotations(source, ids, paths, poses[keep], visible[keep], stats)
 
 
-def _image_folders(json_path: Path, image_dir: str | os.PathLike | None) -> list[Path]:
+def image_folders(json_path: Path, image_dir: str | os.PathLike | None) -> list[Path]:
     if image_dir is not None:
         return [Path(image_dir)]
     here = json_path.parent
@@ -290,7 +290,7 @@ def read_coco_annotations(json_path: str | os.PathLike, image_dir: str | os.Path
         keypoints.append(kp.reshape(len(COCO_KEYPOINTS), 3))
     kps = np.array(keypoints).reshape(-1, len(COCO_KEYPOINTS), 3)
     poses, visible = coco_to_lsp(kps)
-    return _finish(source, ids, names, poses, visible, _image_folders(path, image_dir), stats)
+    return _finish(source, ids, names, poses, visible, image_folders(path, image_dir), stats)
 
 
 def read_mpii_annotations(json_path: str | os.PathLike, image_dir: str | os.PathLike | None = None,
@@ -325,7 +325,7 @@ def read_mpii_annotations(json_path: str | os.PathLike, image_dir: str | os.Path
         visible.append(vis[_MPII_INDICES] > 0)
     stats = {"annotations": len(ids)}
     return _finish(source, ids, names, np.array(poses, np.float32).reshape(-1, NUM_JOINTS, 2),
-                   np.array(visible, bool).reshape(-1, NUM_JOINTS), _image_folders(path, image_dir), stats)
+                   np.array(visible, bool).reshape(-1, NUM_JOINTS), image_folders(path, image_dir), stats)
 
 
 def read_annotations(fmt: str, path: str | os.PathLike) -> Annotations:

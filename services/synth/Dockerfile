@@ -2,7 +2,7 @@
 # The base image is a tag: pin it by digest (python:3.11-slim@sha256:...) where the registry can be asked.
 FROM python:3.11-slim
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1
-RUN useradd --system --uid 10001 --create-home --home-dir /home/app app
+RUN useradd --system --uid 10001 --create-home --home-dir /var/lib/app app
 WORKDIR /app
 # The hashed lock (requirements/lock/synth.txt, compiled from requirements/synth.txt).
 COPY requirements/lock/synth.txt requirements/lock/

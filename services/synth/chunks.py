@@ -29,7 +29,7 @@ from shared.matching import build_index
 from shared.paths import check_tree_under
 from shared.mocap import build_library
 from shared.shards import SHARD_SUFFIX, TMP_MARK, chunk_range, code_version, shard_name, write_manifest
-from shared.sources import _image_folders as image_folders  # the json readers' own search rule
+from shared.annotations import image_folders  # the json readers' own search rule
 from shared.sources import load_pool
 from shared.synthesis import write_shard
 

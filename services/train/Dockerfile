@@ -2,7 +2,7 @@
 FROM python:3.11-slim
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1
 ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
-RUN useradd --system --uid 10001 --create-home --home-dir /home/app app
+RUN useradd --system --uid 10001 --create-home --home-dir /var/lib/app app
 WORKDIR /app
 COPY requirements/core.txt requirements/train.txt requirements/
 RUN pip install --no-cache-dir --extra-index-url "$TORCH_INDEX_URL" -r requirements/train.txt

@@ -16,7 +16,7 @@ from services.infer.admission import Budget
 from services.infer.decoding import reduction
 from services.common.problems import RequestProblem
 from shared.orientation import jpeg_orientation
-from tests.fixtures.infer.make_model import example_crop, make_params
+from scripts.fixture_model import example_crop, make_params
 from tests.services.infer.support import assert_problem, encode, upload, uniform
 from tests.support import uvicorn_server
 
