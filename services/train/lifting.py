@@ -1,0 +1,138 @@
+"""A 2D-to-3D lifting network conditioned on a pose class, and its geometry (torch).
+
+The network (after Martinez et al., "A simple yet effective baseline for 3d
+human pose estimation", ICCV 2017: a residual MLP with batch norm and dropout)
+reads one image's 2D pose and one pose class's anchor, and answers a 3D pose
+and the error it expects of that answer:
+
+- **2D input** (``normalise_2d``): the 14 joints in px of the 220 box, centred on
+  the pelvis (the mean of the hips) and divided by their RMS spread about their
+  mean, so the input is free of the box's placement and scale.
+- **Anchor input** (``normalise_anchor``): the class's camera-oriented mean 3D
+  pose, pelvis-centred, in metres. Each of an image's top-k classes gives its
+  own anchor, so its k answers differ where the 2D leaves the 3D open (the
+  depth order of the limbs, above all).
+- **Output**: the 3D pose, camera frame, pelvis-centred, in metres (``lift``
+  returns it in mm, torso-centred, as the served graph answers), and the log of
+  its expected PA-MPJPE in mm (``log_error``), which ranks the hypotheses.
+
+``fit_projection`` is the weak-perspective projection of each 3D answer,
+fitted by least squares (one scale, one 2D offset) to the 2D pose it was lifted
+from: a hypothesis's ``pose_2d``. ``procrustes_error`` is the batched PA-MPJPE
+that trains the error output.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from shared.skeleton import BONES, JOINT_INDEX, NUM_JOINTS, TORSO_JOINTS
+
+HIPS = (JOINT_INDEX["r_hip"], JOINT_INDEX["l_hip"])
+IN_2D = NUM_JOINTS * 2
+IN_ANCHOR = NUM_JOINTS * 3
+MM = 1000.0  # the network's 3D unit is the metre
+
+
+def pelvis(poses: torch.Tensor) -> torch.Tensor:
+    """(..., 14, D) -> (..., 1, D): the mean of the two hips."""
+    return poses[..., list(HIPS), :].mean(dim=-2, keepdim=True)
+
+
+def normalise_2d(pose_2d: torch.Tensor) -> torch.Tensor:
+    """(..., 14, 2) px -> (..., 28): pelvis-centred, divided by the joints' RMS spread about their mean."""
+    centred = pose_2d - pose_2d.mean(dim=-2, keepdim=True)
+    spread = centred.pow(2).sum(dim=-1).mean(dim=-1).clamp_min(1e-6).sqrt()
+    out = (pose_2d - pelvis(pose_2d)) / spread[..., None, None]
+    return out.flatten(-2)
+
+
+def normalise_anchor(anchor_3d: torch.Tensor) -> torch.Tensor:
+    """(..., 14, 3) mm -> (..., 42): pelvis-centred, in metres."""
+    return ((anchor_3d - pelvis(anchor_3d)) / MM).flatten(-2)
+
+
+class ResidualBlock(nn.Module):
+    """Two (linear, batch norm, ReLU, dropout) layers with a skip connection: (N, W) -> (N, W)."""
+
+    def __init__(self, width: int, dropout: float) -> None:
+        super().__init__()
+        self.layers = nn.Sequential(*(m for _ in range(2) for m in (
+            nn.Linear(width, width), nn.BatchNorm1d(width), nn.ReLU(), nn.Dropout(dropout))))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.layers(x)
+
+
+class LiftNet(nn.Module):
+    """(2D pose, anchor) -> (3D pose, log expected error); see the module docstring.
+
+    forward(x_2d (N, 28), x_anchor (N, 42)) -> (pose (N, 14, 3) m pelvis-centred,
+    log_error (N,) log mm). The 3D output is the anchor plus a learnt offset.
+    """
+
+    def __init__(self, width: int = 512, blocks: int = 2, dropout: float = 0.25) -> None:
+        super().__init__()
+        self.width, self.blocks, self.dropout = width, blocks, dropout
+        self.stem = nn.Sequential(nn.Linear(IN_2D + IN_ANCHOR, width), nn.BatchNorm1d(width), nn.ReLU(),
+                                  nn.Dropout(dropout))
+        self.body = nn.Sequential(*(ResidualBlock(width, dropout) for _ in range(blocks)))
+        self.pose = nn.Linear(width, IN_ANCHOR)
+        self.error = nn.Linear(width, 1)
+
+    def config(self) -> dict:
+        return {"width": self.width, "blocks": self.blocks, "dropout": self.dropout}
+
+    def forward(self, x_2d: torch.Tensor, x_anchor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.body(self.stem(torch.cat([x_2d, x_anchor], dim=-1)))
+        pose = (x_anchor + self.pose(h)).unflatten(-1, (NUM_JOINTS, 3))
+        return pose - pelvis(pose), self.error(h).squeeze(-1)
+
+
+def lift(net: LiftNet, pose_2d: torch.Tensor, anchors_3d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Lift one 2D pose per image under each of its T anchors.
+
+    pose_2d: (B, 14, 2) px; anchors_3d: (B, T, 14, 3) mm. Returns (poses_3d
+    (B, T, 14, 3) mm, camera frame, torso-centred; log_error (B, T) log mm).
+    """
+    b, t = anchors_3d.shape[:2]
+    x_2d = normalise_2d(pose_2d).unsqueeze(1).expand(b, t, IN_2D).reshape(b * t, IN_2D)
+    pose, log_error = net(x_2d, normalise_anchor(anchors_3d).reshape(b * t, IN_ANCHOR))
+    pose = pose.reshape(b, t, NUM_JOINTS, 3) * MM
+    pose = pose - pose[:, :, list(TORSO_JOINTS)].mean(dim=2, keepdim=True)
+    return pose, log_error.reshape(b, t)
+
+
+def fit_projection(poses_3d: torch.Tensor, pose_2d: torch.Tensor) -> torch.Tensor:
+    """Each 3D pose's weak-perspective projection fitted to a 2D pose.
+
+    poses_3d: (..., 14, 3) mm; pose_2d: (..., 14, 2) px (broadcast against
+    poses_3d). Returns (..., 14, 2) px: ``s * X[:, :2] + t`` with the scale s
+    and offset t of least squares over the joints (``camera.weak_perspective_fit``).
+    """
+    xy = poses_3d[..., :2]
+    uv = pose_2d.expand_as(xy)
+    xy_mean, uv_mean = xy.mean(dim=-2, keepdim=True), uv.mean(dim=-2, keepdim=True)
+    xc, uc = xy - xy_mean, uv - uv_mean
+    scale = (xc * uc).sum(dim=(-2, -1)) / (xc * xc).sum(dim=(-2, -1)).clamp_min(1e-12)
+    return scale[..., None, None] * xc + uv_mean
+
+
+def procrustes_error(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """(N, 14, 3), (N, 14, 3) -> (N,) PA-MPJPE over all 14 joints (similarity Procrustes), in pred's units."""
+    p = pred - pred.mean(dim=1, keepdim=True)
+    g = gt - gt.mean(dim=1, keepdim=True)
+    u, s, vt = torch.linalg.svd(p.transpose(1, 2) @ g)
+    d = torch.sign(torch.linalg.det(u @ vt))
+    s = torch.cat([s[:, :2], (s[:, 2] * d)[:, None]], dim=1)
+    u = torch.cat([u[:, :, :2], u[:, :, 2:] * d[:, None, None]], dim=2)
+    scale = s.sum(dim=1) / p.pow(2).sum(dim=(1, 2)).clamp_min(1e-12)
+    aligned = scale[:, None, None] * p @ (u @ vt)
+    return (aligned - g).norm(dim=-1).mean(dim=-1)
+
+
+def bone_lengths(poses: torch.Tensor) -> torch.Tensor:
+    """(..., 14, 3) -> (..., 13): the length of each of ``skeleton.BONES``."""
+    a, b = zip(*BONES)
+    return (poses[..., list(a), :] - poses[..., list(b), :]).norm(dim=-1)

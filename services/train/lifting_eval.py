@@ -1,0 +1,171 @@
+"""Score 3D hypotheses against 3D labels: a served model's own, a lifting network's, and fixed poses.
+
+    python -m services.train.lifting_eval --material VAL.npz --classes WEIGHTS.pt --mocap h36m:DIR/S1.npz [...]
+        [--lifter LIFTER.pt] [--alpha A ...] [--tie-xy] [--json OUT.json]
+
+Over the 14 joints: PA-MPJPE (similarity Procrustes) and the MPJPE after
+centring both poses on the pelvis, each for the top-1, the best of 5 and the
+best of all T hypotheses; the mean error at each rank 1..5; the median bone
+lengths of the top-1 against the labels'; and, paired sample by sample against
+the fixed upright pose (the mean of the MoCap library, seen from the front),
+the mean difference, its standard error and the share of samples won.
+
+A lifting network's hypotheses are ordered by ``log p - alpha * log e``: the
+classifier's probability p of the anchor's class and the network's expected
+error e (alpha 0: the classifier's order). ``--tie-xy`` keeps only the depths
+of the lifted poses and puts their x, y on the 2D answer (each pose's own
+weak-perspective scale), so every hypothesis projects exactly onto the 2D branch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from shared.camera import place_on_image, view_pose, weak_perspective_fit
+from shared.metrics import pa_mpjpe
+from shared.mocap import build_library
+from shared.skeleton import BONES, JOINTS, NUM_JOINTS
+from shared.sources import parse_source_arg
+from services.train.lifting import LiftNet, lift
+
+ALL_JOINTS = tuple(range(NUM_JOINTS))
+RANKS = 5
+
+
+def pelvis_mpjpe(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """(..., 14, 3) mm each -> (...) mm: the mean joint error after centring both on the mean of the hips."""
+    centre = lambda p: p - p[..., [2, 3], :].mean(axis=-2, keepdims=True)  # noqa: E731
+    return np.linalg.norm(centre(pred) - centre(gt), axis=-1).mean(axis=-1)
+
+
+def hypothesis_errors(poses: np.ndarray, gt: np.ndarray) -> dict[str, np.ndarray]:
+    """poses (N, T, 14, 3) mm, gt (N, 14, 3) mm -> {"pa", "pelvis"}: (N, T) mm each, over the 14 joints."""
+    g = np.broadcast_to(np.asarray(gt, np.float64)[:, None], poses.shape)
+    return {"pa": pa_mpjpe(poses, g, ALL_JOINTS), "pelvis": pelvis_mpjpe(poses, g)}
+
+
+def summarise(errors: np.ndarray) -> dict[str, float | list[float]]:
+    """(N, T) errors in rank order -> top-1, best of 5, best of T and the mean at ranks 1..5."""
+    return {"top1": float(errors[:, 0].mean()), "best5": float(errors[:, :RANKS].min(axis=1).mean()),
+            f"best{errors.shape[1]}": float(errors.min(axis=1).mean()),
+            "by_rank": [round(float(errors[:, r].mean()), 2) for r in range(min(RANKS, errors.shape[1]))]}
+
+
+def bone_medians(poses: np.ndarray) -> dict[str, float]:
+    """(N, 14, 3) mm -> {"a-b": median length in mm} over ``skeleton.BONES``."""
+    return {f"{JOINTS[a]}-{JOINTS[b]}": float(np.median(np.linalg.norm(poses[:, a] - poses[:, b], axis=-1)))
+            for a, b in BONES}
+
+
+def paired(model: np.ndarray, baseline: np.ndarray) -> dict[str, float]:
+    """Per-sample errors (N,) of a model and a baseline -> mean difference (model - baseline), its standard
+    error and the share of samples where the model's error is lower."""
+    d = np.asarray(model, np.float64) - np.asarray(baseline, np.float64)
+    return {"mean_diff": float(d.mean()), "se": float(d.std(ddof=1) / np.sqrt(len(d))),
+            "won": float((d < 0).mean())}
+
+
+def upright_pose(mocap: list[tuple[str, Path]]) -> np.ndarray:
+    """(14, 3) mm: the mean pose of the MoCap library, seen from the front at eye level, camera frame."""
+    library = build_library(mocap)
+    return view_pose(library.poses.astype(np.float64).mean(axis=0), 0.0, 0.0, 6000.0)[0]
+
+
+@torch.no_grad()
+def lifted_answers(net: LiftNet, material: dict, means_3d: np.ndarray, alpha: float = 0.0,
+                   tie_xy: bool = False, batch: int = 64) -> dict[str, np.ndarray]:
+    """The lifting network's T hypotheses for each material sample, ordered as the module docstring says.
+
+    Returns {"poses_3d" (N, T, 14, 3) mm, "poses_2d" (N, T, 14, 2) px (each pose's fitted projection), "order"
+    (N, T) the classifier's ranks in the new order}."""
+    poses, log_err = [], []
+    for s in range(0, len(material["net_2d"]), batch):
+        p2 = torch.from_numpy(material["net_2d"][s:s + batch].astype(np.float32))
+        anchors = torch.from_numpy(means_3d[material["class_ids"][s:s + batch]].astype(np.float32))
+        p3, le = lift(net, p2, anchors)
+        poses.append(p3.numpy())
+        log_err.append(le.numpy())
+    poses_3d, log_err = np.concatenate(poses).astype(np.float64), np.concatenate(log_err)
+    net_2d = np.broadcast_to(material["net_2d"][:, None].astype(np.float64), poses_3d.shape[:-1] + (2,))
+    scale, offset = weak_perspective_fit(poses_3d, net_2d)
+    if tie_xy:
+        poses_3d = place_on_image(poses_3d, net_2d, scale, offset)
+    order = np.argsort(-(np.log(np.maximum(material["scores"], 1e-12)) - alpha * log_err), axis=1, kind="stable")
+    take = lambda a: np.take_along_axis(a, order.reshape(order.shape + (1,) * (a.ndim - 2)), axis=1)  # noqa: E731
+    poses_2d = scale[..., None, None] * poses_3d[..., :2] + offset[..., None, :]
+    return {"poses_3d": take(poses_3d), "poses_2d": take(poses_2d), "order": order}
+
+
+def score(name: str, poses: np.ndarray, material: dict, fixed: np.ndarray) -> dict:
+    """The figures of the module docstring for hypotheses ``poses`` (N, T, 14, 3) in rank order."""
+    gt = material["pose_3d"].astype(np.float64)
+    errors = hypothesis_errors(poses, gt)
+    fixed_pa = hypothesis_errors(np.broadcast_to(fixed, gt.shape)[:, None], gt)["pa"][:, 0]
+    out = {"name": name, "pa": summarise(errors["pa"]), "pelvis": summarise(errors["pelvis"]),
+           "vs_upright_pa": paired(errors["pa"][:, 0], fixed_pa), "bones": bone_medians(poses[:, 0]),
+           "rank_of_best_pa": float(errors["pa"].argmin(axis=1).mean() + 1)}
+    print(f"{name:40s} PA top1 {out['pa']['top1']:6.1f} best5 {out['pa']['best5']:6.1f} "
+          f"ranks {out['pa']['by_rank']} | pelvis top1 {out['pelvis']['top1']:6.1f} "
+          f"best5 {out['pelvis']['best5']:6.1f} | vs upright {out['vs_upright_pa']['mean_diff']:+.1f} "
+          f"± {out['vs_upright_pa']['se']:.1f} won {out['vs_upright_pa']['won']:.2f}", flush=True)
+    return out
+
+
+def limb_report(poses: np.ndarray, gt: np.ndarray) -> dict[str, float]:
+    """Median bone length ratio (answer / label) per bone, of the top-1."""
+    got, want = bone_medians(poses[:, 0]), bone_medians(gt)
+    return {k: round(got[k] / want[k], 3) for k in got}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m services.train.lifting_eval", description=__doc__.split("\n")[0])
+    p.add_argument("--material", type=Path, required=True)
+    p.add_argument("--classes", type=Path, required=True)
+    p.add_argument("--mocap", nargs="+", type=parse_source_arg, required=True, help="the upright pose's library")
+    p.add_argument("--lifter", type=Path)
+    p.add_argument("--alpha", type=float, nargs="+", default=[0.0])
+    p.add_argument("--tie-xy", action="store_true")
+    p.add_argument("--json", type=Path)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from services.train.fit import classes_from_checkpoint, load_checkpoint
+    from services.train.lifting_train import load_lifter, load_material
+
+    args = build_parser().parse_args(argv)
+    torch.set_num_threads(1)
+    material = load_material(args.material)
+    means_3d = classes_from_checkpoint(load_checkpoint(args.classes)).means_3d
+    fixed = upright_pose(args.mocap)
+    gt = material["pose_3d"].astype(np.float64)
+    results = [score("model", material["net_3d"].astype(np.float64), material, fixed),
+               score("upright pose", np.broadcast_to(fixed, gt.shape)[:, None], material, fixed)]
+    results[0]["bone_ratio"] = limb_report(material["net_3d"], gt)
+    if args.lifter is not None:
+        net, _ = load_lifter(args.lifter)
+        for alpha in args.alpha:
+            answers = lifted_answers(net, material, means_3d, alpha, args.tie_xy)
+            results.append(score(f"lifted alpha {alpha}{' tie-xy' if args.tie_xy else ''}", answers["poses_3d"],
+                                 material, fixed))
+            results[-1]["bone_ratio"] = limb_report(answers["poses_3d"], gt)
+            results[-1]["paired_vs_model_pa"] = paired(
+                hypothesis_errors(answers["poses_3d"][:, :1], gt)["pa"][:, 0],
+                hypothesis_errors(material["net_3d"][:, :1].astype(np.float64), gt)["pa"][:, 0])
+            proj = np.linalg.norm(answers["poses_2d"][:, 0] - material["net_2d"], axis=-1).mean()
+            print(f"    top-1 fitted projection vs the 2D answer: {proj:.2f} px; bones {results[-1]['bone_ratio']}"
+                  f"; vs model {results[-1]['paired_vs_model_pa']}")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
