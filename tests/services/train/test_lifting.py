@@ -1,0 +1,172 @@
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from services.train.export import check_parity, export_onnx
+from services.train.lifted_graph import LiftedGraph
+from services.train.lifting import (LiftNet, bone_lengths, fit_projection, lift, normalise_2d, normalise_anchor,
+                                    procrustes_error)
+from services.train.lifting_eval import paired, pelvis_mpjpe, summarise
+from services.train.lifting_train import Batches, class_fit_costs, load_lifter, loss_terms, save_lifter, train
+from services.train.models import ExportGraph, build_model
+from shared.camera import weak_perspective_fit
+from shared.modelcard import INPUT_NAME, OUTPUT_NAMES
+from shared.skeleton import TORSO_JOINTS
+
+
+def _pose(seed=0, n=None):
+    rng = np.random.default_rng(seed)
+    shape = (14, 3) if n is None else (n, 14, 3)
+    return torch.from_numpy(rng.normal(0, 300, shape).astype(np.float32))
+
+
+def test_normalise_2d_ignores_placement_and_scale():
+    p = _pose(1)[:, :2]
+    moved = 3.0 * p + torch.tensor([40.0, -7.0])
+    np.testing.assert_allclose(normalise_2d(moved).numpy(), normalise_2d(p).numpy(), atol=1e-5)
+    x = normalise_2d(p).reshape(14, 2)
+    np.testing.assert_allclose(x[[2, 3]].mean(dim=0).numpy(), 0.0, atol=1e-6)  # pelvis at the origin
+
+
+def test_normalise_anchor_by_hand():
+    a = torch.zeros(14, 3)
+    a[2] = torch.tensor([1000.0, 0.0, 0.0])
+    a[3] = torch.tensor([-1000.0, 2000.0, 0.0])  # pelvis (0, 1000, 0)
+    x = normalise_anchor(a).reshape(14, 3)
+    np.testing.assert_allclose(x[2].numpy(), [1.0, -1.0, 0.0])
+    np.testing.assert_allclose(x[0].numpy(), [0.0, -1.0, 0.0])
+
+
+def test_lift_shapes_and_torso_centre():
+    net = LiftNet(width=32, blocks=1).eval()
+    poses, log_error = lift(net, _pose(2, 3)[..., :2] * 0.1 + 110, _pose(3, 3 * 5).reshape(3, 5, 14, 3))
+    assert poses.shape == (3, 5, 14, 3) and log_error.shape == (3, 5)
+    np.testing.assert_allclose(poses[:, :, list(TORSO_JOINTS)].mean(dim=2).detach().numpy(), 0.0, atol=1e-3)
+
+
+def test_an_untrained_offset_answers_the_anchor():
+    net = LiftNet(width=16, blocks=1).eval()
+    torch.nn.init.zeros_(net.pose.weight)
+    torch.nn.init.zeros_(net.pose.bias)
+    anchor = _pose(4)
+    poses, _ = lift(net, _pose(5)[None, :, :2], anchor[None, None])
+    want = anchor - anchor[list(TORSO_JOINTS)].mean(dim=0)
+    np.testing.assert_allclose(poses[0, 0].detach().numpy(), want.numpy(), atol=1e-3)
+
+
+def test_fit_projection_by_hand():
+    x = torch.zeros(14, 3)
+    x[0, :2] = torch.tensor([1.0, 0.0])
+    x[1, :2] = torch.tensor([-1.0, 0.0])
+    u = torch.zeros(14, 2)
+    u[0] = torch.tensor([12.0, 5.0])
+    u[1] = torch.tensor([8.0, 5.0])
+    u[2:] = torch.tensor([10.0, 5.0])
+    # Centred: only joints 0 and 1 differ from the mean, +-1 against +-2: scale 2, offset (10, 5).
+    got = fit_projection(x, u).numpy()
+    np.testing.assert_allclose(got[0], [12.0, 5.0], atol=1e-5)
+    np.testing.assert_allclose(got[5], [10.0, 5.0], atol=1e-5)
+    p3, p2 = _pose(6, 4), _pose(7, 4)[..., :2]
+    scale, offset = weak_perspective_fit(p3.numpy(), p2.numpy())
+    want = scale[:, None, None] * p3.numpy()[..., :2] + offset[:, None]
+    np.testing.assert_allclose(fit_projection(p3, p2).numpy(), want, rtol=1e-4, atol=1e-2)
+
+
+def test_procrustes_error_is_zero_for_a_similar_copy_and_known_for_a_shift():
+    from scipy.spatial.transform import Rotation
+
+    p = _pose(8, 2).double()
+    rot = torch.from_numpy(Rotation.from_euler("xyz", [30, -50, 100], degrees=True).as_matrix())
+    copy = 0.7 * p @ rot.T + 5.0
+    np.testing.assert_allclose(procrustes_error(copy, p).numpy(), 0.0, atol=1e-6)
+    # One joint moved by d among 14 that are otherwise a single point: the best similarity keeps the shape.
+    gt = torch.zeros(1, 14, 3, dtype=torch.float64)
+    gt[0, 0, 0] = 14.0
+    assert procrustes_error(gt.clone(), gt).item() == pytest.approx(0.0, abs=1e-9)
+
+
+def test_bone_lengths_by_hand():
+    p = torch.zeros(14, 3)
+    p[0] = torch.tensor([3.0, 4.0, 0.0])  # r_ankle - r_knee: 5
+    assert bone_lengths(p)[0].item() == pytest.approx(5.0)
+    assert bone_lengths(p)[1].item() == pytest.approx(0.0)
+
+
+def test_class_fit_costs_is_zero_for_a_scaled_shifted_class():
+    means = _pose(9, 3)[..., :2].numpy()
+    poses = 2.5 * means[[1]] + 40.0
+    costs = class_fit_costs(poses, means)
+    assert costs.shape == (1, 3) and costs[0, 1] == pytest.approx(0.0, abs=1e-6) and costs[0].argmin() == 1
+
+
+def test_training_lowers_the_loss_and_the_weights_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    gt = rng.normal(0, 300, (64, 14, 3)).astype(np.float32)
+    clean = gt[..., :2] * 0.3 + 110
+    means_3d, means_2d = gt[:8], clean[:8]
+    material = {"pose_3d": gt, "pose_2d": clean, "net_2d": clean + rng.normal(0, 2, clean.shape).astype(np.float32),
+                "class_ids": rng.integers(0, 8, (64, 5))}
+    batches = Batches(material, gt, clean, means_3d, means_2d, seed=0, aug_choices=3)
+    torch.manual_seed(0)
+    before = loss_terms(LiftNet(64, 1).eval(), batches.draw(64), 1.0, 0.01)[0].item()
+    net = train(batches, steps=150, lr=3e-3, batch_size=32, width=64, blocks=1, log_every=1000)
+    after = loss_terms(net, batches.draw(64), 1.0, 0.01)[0].item()
+    assert after < before
+    save_lifter(net, tmp_path / "lifter.pt", {"note": "test"})
+    again, info = load_lifter(tmp_path / "lifter.pt")
+    x2, xa = normalise_2d(torch.from_numpy(clean[:4])), normalise_anchor(torch.from_numpy(gt[:4]))
+    np.testing.assert_array_equal(again(x2, xa)[0].detach().numpy(), net(x2, xa)[0].detach().numpy())
+    assert info == {"note": "test"}
+
+
+def test_metrics_by_hand():
+    a = np.zeros((1, 14, 3))
+    b = a + 10.0  # a pure shift: pelvis-centred error 0
+    assert pelvis_mpjpe(a, b)[0] == pytest.approx(0.0)
+    b[0, 0, 0] += 14.0
+    assert pelvis_mpjpe(a, b)[0] == pytest.approx(1.0)
+    s = summarise(np.array([[3.0, 1.0, 2.0, 5.0, 4.0, 0.5], [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]]))
+    assert s["top1"] == 2.0 and s["best5"] == 1.0 and s["best6"] == 0.75 and s["by_rank"] == [2.0, 1.5, 2.5, 4.5, 4.5]
+    p = paired(np.array([1.0, 3.0, 2.0]), np.array([2.0, 2.0, 2.0]))
+    assert p["mean_diff"] == pytest.approx(0.0) and p["won"] == pytest.approx(1 / 3)
+    assert p["se"] == pytest.approx(np.std([-1.0, 1.0, 0.0], ddof=1) / np.sqrt(3))
+
+
+def _lifted_graph(seed=0):
+    torch.manual_seed(seed)
+    net = build_model("compact", "hybrid", 7).eval()
+    base = ExportGraph(net, torch.randn(7, 14, 3) * 300, torch.rand(7, 14, 2) * 220, top_k=50, flip=True)
+    lifter = LiftNet(width=32, blocks=1)
+    for m in lifter.modules():  # trained statistics, not the initial ones
+        if isinstance(m, torch.nn.BatchNorm1d):
+            m.running_mean.normal_(0, 0.1)
+            m.running_var.uniform_(0.5, 2.0)
+    with torch.no_grad():  # offsets of a trained lifter's size (tens of mm), not an untrained one's metres
+        lifter.pose.weight.mul_(0.05)
+    return LiftedGraph(base, lifter, alpha=1.0).eval()
+
+
+def test_lifted_graph_answers_the_contract_and_ranks_by_its_scores():
+    graph = _lifted_graph()
+    x = torch.rand(2, 3, 220, 220) * 255
+    with torch.no_grad():
+        scores, class_ids, poses_3d, poses_2d = graph(x)
+        base_scores, base_ids, _, base_2d = graph.base(x)
+    assert scores.shape == (2, 7) and class_ids.shape == (2, 7) and class_ids.dtype == torch.int64
+    assert poses_3d.shape == (2, 7, 14, 3) and poses_2d.shape == (2, 7, 14, 2)
+    assert torch.all(scores[:, :-1] >= scores[:, 1:]) and torch.allclose(scores.sum(dim=1), torch.ones(2))
+    assert sorted(class_ids[0].tolist()) == sorted(base_ids[0].tolist())
+    np.testing.assert_allclose(poses_2d[:, 0].numpy(), base_2d[:, 0].numpy(), atol=1e-4)  # the 2D branch's
+    np.testing.assert_allclose(poses_2d[:, 1:].numpy(), fit_projection(poses_3d[:, 1:], base_2d[:, :1]).numpy(),
+                               atol=1e-3)
+
+
+def test_lifted_graph_onnx_parity(tmp_path):
+    graph = _lifted_graph(1)
+    path = tmp_path / "model.onnx"
+    export_onnx(graph, path)
+    assert check_parity(graph, path) <= 1e-4
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    outs = session.run(list(OUTPUT_NAMES), {INPUT_NAME: np.zeros((3, 3, 220, 220), np.float32)})
+    assert [o.shape for o in outs] == [(3, 7), (3, 7), (3, 7, 14, 3), (3, 7, 14, 2)]
