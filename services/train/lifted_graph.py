@@ -1,7 +1,8 @@
 """The served graph with lifted hypotheses: a hybrid ``ExportGraph`` followed by the lifting network.
 
     python -m services.train.lifted_graph --checkpoint WEIGHTS.pt --lifter LIFTER.pt --out DIR
-        [--alpha A] [--flip-test] [--zoom Z] [--model-id ID] [--weights]
+        [--alpha A] [--flip-test] [--zoom Z] [--model-id ID] [--weights] [--project-top1]
+        [--metrics-from MODEL_DIR] [--metrics-3d FIGURES.json]
 
 ``LiftedGraph`` keeps the four outputs of the contract (``shared.modelcard``),
 so infer needs no change:
@@ -27,7 +28,7 @@ of ``export.check_parity``.
 from __future__ import annotations
 
 import argparse
-import os
+import json
 import shutil
 import sys
 from collections.abc import Sequence
@@ -126,13 +127,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model-id")
     p.add_argument("--weights", action="store_true", help="also write weights.pt and lifter.pt")
     p.add_argument("--project-top1", action="store_true", help="the top-1's pose_2d is its projection too")
+    p.add_argument("--metrics-from", type=Path, help="a model folder whose card's metrics the card keeps")
+    p.add_argument("--metrics-3d", type=Path, help="a JSON of 3D figures, kept in the card's metrics")
     return p
+
+
+def card_metrics(metrics_from: Path | None, metrics_3d: Path | None) -> dict | None:
+    """The metrics of another card (the same image network's 2D figures), plus 3D figures from a JSON file."""
+    if metrics_from is None and metrics_3d is None:
+        return None
+    metrics = dict(load_model_card(metrics_from)["metrics"]) if metrics_from is not None else {}
+    if metrics_3d is not None:
+        metrics["heldout_subject_3d"] = json.loads(Path(metrics_3d).read_text())
+    return metrics
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     card = export_lifted(args.checkpoint, args.lifter, args.out, args.alpha, args.flip_test, args.zoom,
-                         args.model_id, args.weights, not args.project_top1)
+                         args.model_id, args.weights, not args.project_top1,
+                         card_metrics(args.metrics_from, args.metrics_3d))
     print(f"wrote {args.out} (version {card['version']})")
     return 0
 

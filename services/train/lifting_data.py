@@ -3,6 +3,7 @@
     python -m services.train.lifting_data --model MODEL_DIR --mocap h36m:DIR/S1.npz [...] --images lsp:DIR
         --exclude-ids JSON [--lifted-split exclude|only|keep] [--pool-photos N] --num-poses N --seed S
         --out FILE.npz
+    python -m services.train.lifting_data --model MODEL_DIR --shards SHARD_DIR --out FILE.npz
 
 Poses of the given MoCap sources (the 5 cm rule of ``mocap.build_library``) are
 drawn without replacement, each seen from one random view of the synthesis
@@ -181,13 +182,14 @@ def save_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> None:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m services.train.lifting_data", description=__doc__.split("\n")[0])
     p.add_argument("--model", type=Path, required=True)
-    p.add_argument("--mocap", nargs="+", type=parse_source_arg, required=True)
-    p.add_argument("--images", nargs="+", type=parse_source_arg, required=True)
-    p.add_argument("--exclude-ids", type=Path, required=True)
+    p.add_argument("--shards", type=Path, help="answer the samples of this shard folder instead of rendering")
+    p.add_argument("--mocap", nargs="+", type=parse_source_arg)
+    p.add_argument("--images", nargs="+", type=parse_source_arg)
+    p.add_argument("--exclude-ids", type=Path)
     p.add_argument("--lifted-split", choices=("exclude", "only", "keep"), default="exclude",
                    help="the photos of the lifted validation split: left out, the only ones, or kept")
     p.add_argument("--pool-photos", type=int, default=None, help="render each chunk from this many photos")
-    p.add_argument("--num-poses", type=int, required=True)
+    p.add_argument("--num-poses", type=int)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True)
     return p
@@ -195,6 +197,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.shards is not None:  # a finished shard folder (a validation shard, say): the model's answers only
+        save_npz(args.out, material_from_shards(args.model, args.shards))
+        print(f"wrote the answers on {args.shards} to {args.out}")
+        return 0
     exclude = set(read_id_list(args.exclude_ids))
     split = lifted_split_ids(args.images, exclude)
     if args.lifted_split == "exclude":

@@ -1,7 +1,7 @@
 """Score 3D hypotheses against 3D labels: a served model's own, a lifting network's, and fixed poses.
 
     python -m services.train.lifting_eval --material VAL.npz --classes WEIGHTS.pt --mocap h36m:DIR/S1.npz [...]
-        [--lifter LIFTER.pt] [--alpha A ...] [--tie-xy] [--json OUT.json]
+        [--lifter LIFTER.pt] [--alpha A ...] [--tie-xy] [--json OUT.json] [--upright-cache FILE.npy]
 
 Over the 14 joints: PA-MPJPE (similarity Procrustes) and the MPJPE after
 centring both poses on the pelvis, each for the top-1, the best of 5 and the
@@ -129,6 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--material", type=Path, required=True)
     p.add_argument("--classes", type=Path, required=True)
     p.add_argument("--mocap", nargs="+", type=parse_source_arg, required=True, help="the upright pose's library")
+    p.add_argument("--upright-cache", type=Path, help="an .npy of the upright pose, written on first use")
     p.add_argument("--lifter", type=Path)
     p.add_argument("--alpha", type=float, nargs="+", default=[0.0])
     p.add_argument("--tie-xy", action="store_true")
@@ -144,7 +145,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(1)
     material = load_material(args.material)
     means_3d = classes_from_checkpoint(load_checkpoint(args.classes)).means_3d
-    fixed = upright_pose(args.mocap)
+    if args.upright_cache is not None and args.upright_cache.exists():
+        fixed = np.load(args.upright_cache)
+    else:
+        fixed = upright_pose(args.mocap)
+        if args.upright_cache is not None:
+            np.save(args.upright_cache, fixed)
     gt = material["pose_3d"].astype(np.float64)
     results = [score("model", material["net_3d"].astype(np.float64), material, fixed),
                score("upright pose", np.broadcast_to(fixed, gt.shape)[:, None], material, fixed)]

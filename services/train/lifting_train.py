@@ -11,7 +11,8 @@ Each batch is half **real** and half **augmented**:
 - augmented: a pose of the MoCap sources seen from a random view of the
   synthesis cameras (``camera.view_pose``), its exact projection plus the 2D
   error of a random real image (answer minus label, joint by joint, px in the
-  220 box), under the anchor of one of the T classes whose mean 2D pose fits that
+  220 box) times a gain drawn uniformly in ``--error-scale`` (a model errs more
+  on photos it never saw than on the material's), under the anchor of one of the T classes whose mean 2D pose fits that
   2D best (weak perspective; a stand-in for the classifier's choice).
 
 The loss is the mean joint error of the pelvis-centred 3D answer (metres),
@@ -69,9 +70,11 @@ class Batches:
     """Draws the half real, half augmented batches of the module docstring (numpy, then torch)."""
 
     def __init__(self, material: dict, aug_3d: np.ndarray, aug_2d: np.ndarray, means_3d: np.ndarray,
-                 means_2d: np.ndarray, seed: int, error_scale: float = 1.0, aug_choices: int = 50) -> None:
+                 means_2d: np.ndarray, seed: int, error_scale: tuple[float, float] = (1.0, 1.0),
+                 aug_choices: int = 50) -> None:
         self.m = material
-        self.residuals = (material["net_2d"] - material["pose_2d"]).astype(np.float32) * error_scale
+        self.residuals = (material["net_2d"] - material["pose_2d"]).astype(np.float32)
+        self.error_scale = error_scale
         self.aug_3d, self.aug_2d = aug_3d, aug_2d
         self.means_3d, self.means_2d = means_3d.astype(np.float32), means_2d.astype(np.float32)
         self.aug_choices = aug_choices
@@ -84,7 +87,8 @@ class Batches:
         real_2d, real_3d = self.m["net_2d"][i], self.m["pose_3d"][i]
         real_cls = self.m["class_ids"][i, ranks]
         j = self.rng.integers(0, len(self.aug_3d), size - half)
-        aug_2d = self.aug_2d[j] + self.residuals[self.rng.integers(0, len(self.residuals), size - half)]
+        gain = self.rng.uniform(*self.error_scale, (size - half, 1, 1)).astype(np.float32)
+        aug_2d = self.aug_2d[j] + gain * self.residuals[self.rng.integers(0, len(self.residuals), size - half)]
         best = np.argsort(class_fit_costs(aug_2d, self.means_2d), axis=1)[:, :self.aug_choices]
         aug_cls = best[np.arange(len(j)), self.rng.integers(0, self.aug_choices, len(j))]
         pose_2d = np.concatenate([real_2d, aug_2d])
@@ -162,7 +166,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--bone-weight", type=float, default=1.0)
-    p.add_argument("--error-scale", type=float, default=1.0, help="scale of the real 2D errors added")
+    p.add_argument("--error-scale", type=float, nargs=2, default=(1.0, 1.0), metavar=("LO", "HI"),
+                   help="the real 2D errors added to the augmented poses are scaled by a factor uniform in [LO, HI]")
+    p.add_argument("--augmented-cache", type=Path, help="an npz of the augmented set, written on first use")
     p.add_argument("--width", type=int, default=512)
     p.add_argument("--blocks", type=int, default=2)
     p.add_argument("--dropout", type=float, default=0.25)
@@ -177,8 +183,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(1)
     classes = classes_from_checkpoint(load_checkpoint(args.classes))
     material = load_material(args.material)
-    aug_3d, aug_2d = augmented_set(args.mocap, args.augmented, args.seed)
-    batches = Batches(material, aug_3d, aug_2d, classes.means_3d, classes.means_2d, args.seed, args.error_scale)
+    if args.augmented_cache is not None and args.augmented_cache.exists():
+        cached = load_material(args.augmented_cache)
+        aug_3d, aug_2d = cached["pose_3d"], cached["pose_2d"]
+    else:
+        aug_3d, aug_2d = augmented_set(args.mocap, args.augmented, args.seed)
+        if args.augmented_cache is not None:
+            np.savez(args.augmented_cache, pose_3d=aug_3d, pose_2d=aug_2d)
+    batches = Batches(material, aug_3d, aug_2d, classes.means_3d, classes.means_2d, args.seed,
+                      tuple(args.error_scale))
     net = train(batches, args.steps, args.lr, args.batch_size, args.bone_weight, seed=args.seed,
                 width=args.width, blocks=args.blocks, dropout=args.dropout)
     save_lifter(net, args.out, {"args": {k: str(v) for k, v in vars(args).items()},

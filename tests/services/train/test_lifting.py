@@ -109,8 +109,8 @@ def test_training_lowers_the_loss_and_the_weights_round_trip(tmp_path):
                 "class_ids": rng.integers(0, 8, (64, 5))}
     batches = Batches(material, gt, clean, means_3d, means_2d, seed=0, aug_choices=3)
     torch.manual_seed(0)
-    before = loss_terms(LiftNet(64, 1).eval(), batches.draw(64), 1.0, 0.01)[0].item()
-    net = train(batches, steps=150, lr=3e-3, batch_size=32, width=64, blocks=1, log_every=1000)
+    before = loss_terms(LiftNet(32, 1).eval(), batches.draw(64), 1.0, 0.01)[0].item()
+    net = train(batches, steps=60, lr=3e-3, batch_size=32, width=32, blocks=1, log_every=1000)
     after = loss_terms(net, batches.draw(64), 1.0, 0.01)[0].item()
     assert after < before
     save_lifter(net, tmp_path / "lifter.pt", {"note": "test"})
