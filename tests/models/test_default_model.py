@@ -4,9 +4,12 @@ import json
 
 from services.train.export import check_parity
 from services.train.fit import RESUME_STATE, graph_from_checkpoint, load_checkpoint
+from services.train.lifted_graph import LIFTER_NAME, LiftedGraph
+from services.train.lifting_train import load_lifter
 from services.train.models import zoomed_size
 from shared.camera import CROP_SIZE
 from shared.modelcard import ONNX_NAME, WEIGHTS_NAME, load_model_card
+from shared.shards import sha256_file
 from shared.sources import read_id_list
 from tests.support import REPO
 
@@ -40,6 +43,10 @@ def test_its_torch_weights_rebuild_the_shipped_graph():
                                                                           card["num_classes"])
     graph, _ = graph_from_checkpoint(weights, card["top_k"], refine="branch" in card["answer"]["pose_2d"],
                                      flip=card["test_time_flip"], zoom=card["test_time_zoom"])
+    if "lifting" in card:  # lifted hypotheses: the image network's graph, then the shipped lifting network
+        assert sha256_file(MODEL / LIFTER_NAME) == card["lifting"]["weights_sha256"]
+        graph = LiftedGraph(graph, load_lifter(MODEL / LIFTER_NAME)[0], card["lifting"]["alpha"],
+                            card["lifting"]["keep_top1_2d"]).eval()
     check_parity(graph, MODEL / ONNX_NAME)  # raises when onnxruntime on the shipped file disagrees
     # Served as the recipe's config says (``reexport`` ships it so when the config changes).
     assert card["test_time_flip"] == CONFIG["flip_test"]
