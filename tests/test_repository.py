@@ -104,7 +104,8 @@ def test_the_default_models_card_holds_no_absolute_path_and_commands_that_run_fr
     training = card["training"]
     for command in [training["command"], *training["resume_commands"]]:
         assert command.startswith("python -m services.train fit ")
-    assert all(line.startswith(("python -m recipes.default.recipe ", "python -m scripts.", "python -m services.train "))
+    assert all(line.startswith(("python -m recipes.default.recipe ", "python -m scripts.", "python -m services.train ",
+                                "python -m services.train."))
                for line in training["reproduce"])
     assert not PROCESS_WORDS.search(json.dumps(card))
 

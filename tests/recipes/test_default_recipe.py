@@ -22,6 +22,7 @@ from services.train import fit as fit_module
 from services.train.config import Settings
 from services.train.fit import load_checkpoint
 from services.common.onnx_model import load_model_card
+from tests.services.synth.heldout_support import SEQUENCES, write_h36m_subject
 
 SAMPLE = REPO / "data" / "sample"
 #: The held-out photos of the toy recipe: ten of the sample's LSPET photos.
@@ -43,6 +44,8 @@ def toy_config(folder: Path) -> Path:
     cfg["finetune"] = {"synthetic_shards": 1, "max_steps": 2, "decay_steps": 2, "warmup_steps": 1}
     cfg["regressor"] = {"head": "regressor", "max_steps": 2, "decay_steps": 2, "warmup_steps": 1}
     cfg["lift"] = {"shard_size": 500}
+    subject = write_h36m_subject(folder / "h36m" / "S9.npz", SEQUENCES)  # the held-out subject, outside DATA
+    cfg["heldout3d"] = {"subject": f"h36m:{subject}", "num_poses": 3, "seed": 1, "shard_size": 2}
     cfg["extend"] = {"synthesis": {"num_poses": 2, "seed": 1}, "fix_sides_px": 20.0, "min_gain_px": -1000.0,
                      "average_with_start": True, "lr": 5e-4, "max_steps": 2, "decay_steps": 2, "warmup_steps": 1,
                      "seed": 1}
