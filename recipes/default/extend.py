@@ -15,7 +15,8 @@ from shared.modelcard import CARD_NAME, WEIGHTS_NAME
 from services.train.checkpoint import CHECKPOINT_NAME, checkpoint_parts, load_checkpoint
 
 from recipes.default.context import Recipe, repo_commit
-from recipes.default.stages import average, eval_real, export, fit_run, lift_photos, real_errors, set_reproduce, synth
+from recipes.default.stages import (average, eval_real, export, fit_run, lift_photos, real_errors, set_reproduce,
+                                    shipped_lifting, synth)
 
 #: The card's ``reproduce`` line of each ``extend`` step starts with this.
 EXTEND_COMMAND = "python -m recipes.default.recipe extend"
@@ -155,7 +156,8 @@ def evaluates_last_checkpoint(base: Path, averaged: bool = False) -> bool:
 def ship(recipe: Recipe, checkpoint: Path, evaluation: Path, card: dict, command: str, commit: str) -> None:
     """Export ``checkpoint`` to the model folder with its weights and the metrics of ``evaluation``, its
     card's ``reproduce`` the shipped ``card``'s plus ``command`` (the step that made it, at ``commit``)."""
-    export(recipe, checkpoint, recipe.model_dir, card["id"], evaluation, weights=True)
+    export(recipe, checkpoint, recipe.model_dir, card["id"], evaluation, weights=True,
+           lifting=shipped_lifting(recipe.model_dir))
     set_reproduce(recipe.model_dir, [*card["training"]["reproduce"],
                                      f"{command}  # from version {card['version']}, at commit {commit}"])
 
@@ -173,7 +175,7 @@ def reexport_step(recipe: Recipe) -> dict:
     card, commit = shipped_card(recipe), repo_commit()
     weights, key = recipe.model_dir / WEIGHTS_NAME, held_out_key(recipe, card)
     base = recipe.root / f"reexport-{card['version']}"
-    export(recipe, weights, base / "model", card["id"], weights=True)
+    export(recipe, weights, base / "model", card["id"], weights=True, lifting=shipped_lifting(recipe.model_dir))
     eval_real(recipe, base / "model", base / "eval.json", baseline=True)  # the mean pose: from its weights.pt
     ship(recipe, weights, base / "eval.json", card, REEXPORT_COMMAND, commit)
     before, after = card["metrics"][key]["pose_2d_px"]["top1"]["all"], real_errors(base / "eval.json", key)["top1"]

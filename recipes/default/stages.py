@@ -22,6 +22,7 @@ from services.train.checkpoint import CHECKPOINT_NAME, load_checkpoint, resume_s
 from services.train.evaluate import run_eval
 from services.train.evaluation import read_metrics
 from services.train.export import export_model
+from services.train.lifted_graph import LIFTER_NAME, export_lifted
 from services.train.fit import fit
 from services.train.lift import lift
 
@@ -95,12 +96,17 @@ def lift_photos(recipe: Recipe, classes: Path, out: Path, fix_sides_px: float | 
 
 
 def export(recipe: Recipe, checkpoint: Path, out: Path, model_id: str, metrics: Path | None = None,
-           refine: bool = True, weights: bool = False) -> dict:
+           refine: bool = True, weights: bool = False, lifting: dict | None = None) -> dict:
     """Export the run ``checkpoint`` to ``out`` as the config serves it (config ``flip_test``, and
     ``test_zoom``, default 1: none), the card's metrics from the eval results ``metrics``; ``refine=False``:
     a hybrid run's class means alone (id suffix -class-means); ``weights``: also weights.pt, the start for
-    fine-tuning. Returns the card."""
+    fine-tuning; ``lifting`` (the card's ``lifting`` and the lifter's ``path``): the graph lifts its 2D to
+    3D with that lifter, as the shipped model does. Returns the card."""
     print(f"export: {checkpoint} to {out}", flush=True)
+    if lifting is not None:
+        return export_lifted(checkpoint, lifting["path"], out, lifting["alpha"], bool(recipe.cfg.get("flip_test")),
+                             recipe.cfg.get("test_zoom", 1.0), model_id, weights, lifting["keep_top1_2d"],
+                             metrics=read_metrics(metrics) if metrics else None)
     return export_model(checkpoint, out, metrics=read_metrics(metrics) if metrics else None,
                         model_id=model_id + ("" if refine else "-class-means"), refine=refine,
                         flip=bool(recipe.cfg.get("flip_test")), weights=weights,
@@ -150,3 +156,9 @@ def set_reproduce(model: Path, commands: list[str]) -> None:
     card = json.loads(card_path.read_text())
     card["training"]["reproduce"] = commands
     write_json_atomic(card_path, card)
+
+
+def shipped_lifting(model_dir: Path) -> dict | None:
+    """The shipped card's ``lifting`` with its lifter's ``path``, for ``export``; None for a graph without one."""
+    lifting = json.loads((model_dir / CARD_NAME).read_text()).get("lifting")
+    return None if lifting is None else {**lifting, "path": model_dir / LIFTER_NAME}
