@@ -72,19 +72,27 @@ def uvicorn_server(app: str, env: dict[str, str] | None = None, ready_path: str 
     port = free_port()
     args = [sys.executable, "-m", "uvicorn", app, "--host", "127.0.0.1", "--port", str(port),
             "--log-level", "warning", *extra]
+    with http_server(args, port, env, ready_path, timeout_s, log) as base:
+        yield base
+
+
+@contextmanager
+def http_server(args: Sequence[str], port: int, env: dict[str, str] | None = None, ready_path: str = "/healthz",
+                timeout_s: float = 60.0, log: Path | None = None) -> Iterator[str]:
+    """Run the server command ``args`` (listening on 127.0.0.1:``port``) as ``uvicorn_server`` runs uvicorn."""
     with child_process(args, env, log) as proc:
         base = f"http://127.0.0.1:{port}"
         deadline = time.monotonic() + timeout_s
         while True:
             if proc.poll() is not None:
                 output = proc.stdout.read() if proc.stdout is not None else f"see {log}"
-                raise RuntimeError(f"{app} exited with {proc.returncode}:\n{output}")
+                raise RuntimeError(f"{' '.join(args[:3])} exited with {proc.returncode}:\n{output}")
             try:
                 if httpx.get(base + ready_path, timeout=1.0).status_code < 500:
                     break
             except httpx.HTTPError:
                 pass
             if time.monotonic() > deadline:
-                raise RuntimeError(f"{app} did not answer {ready_path} within {timeout_s} s")
+                raise RuntimeError(f"{' '.join(args[:3])} did not answer {ready_path} within {timeout_s} s")
             time.sleep(0.1)
         yield base

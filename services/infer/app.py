@@ -13,7 +13,6 @@ reader in ``uploads`` and the problem types in ``problems``.
 from __future__ import annotations
 
 import logging
-import os
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -48,10 +47,11 @@ class InferMetrics(HttpMetrics):
 @asynccontextmanager
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: Settings = app.state.settings
-    app.state.limiter = anyio.CapacityLimiter(settings.max_concurrent_inferences or os.cpu_count() or 1)
+    app.state.limiter = anyio.CapacityLimiter(settings.inferences_per_worker())
     try:
         app.state.model = await anyio.to_thread.run_sync(
-            load_model, settings.model_dir, settings.intra_op_threads, settings.inter_op_threads)
+            load_model, settings.model_dir, settings.threads_per_worker(), settings.inter_op_threads,
+            settings.execution_mode, settings.allow_spinning)
     except ModelCardError as err:
         log.error("refusing to start: %s", err)
         raise

@@ -6,8 +6,10 @@ bare environment with the in-repo default model.
 
 from __future__ import annotations
 
+import os
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -30,14 +32,35 @@ class Settings(BaseSettings):
         40_000_000, ge=64,
         description="Largest width * height of an upload, read from its header before decoding (422).")
     min_side: int = Field(8, ge=1, description="Smallest accepted width and height in px (422).")
+    workers: int = Field(
+        1, ge=1, description="Server processes of ``python -m services.infer``, each with its own session.")
     intra_op_threads: int = Field(
-        0, ge=0, description="onnxruntime threads inside one operator; 0 lets onnxruntime choose.")
+        0, ge=0, description="onnxruntime threads inside one operator, per worker; 0 means the CPU cores "
+                             "shared out among the workers (at least 1).")
     inter_op_threads: int = Field(
-        1, ge=0, description="onnxruntime threads across operators (only used by a parallel graph).")
+        1, ge=0, description="onnxruntime threads across operators (only used by the parallel execution mode).")
+    execution_mode: Literal["sequential", "parallel"] = Field(
+        "sequential", description="onnxruntime's execution mode: run independent branches of the graph one "
+                                  "after the other, or at once on the inter-op threads.")
+    allow_spinning: bool = Field(
+        False, description="Let onnxruntime's idle threads spin for work (lower latency on an otherwise idle "
+                           "machine) instead of sleeping (which leaves the cores to the HTTP work).")
     max_concurrent_inferences: int = Field(
-        0, ge=0, description="Requests decoding or in the model at once (threadpool slots); "
-                             "0 means one per CPU core.")
+        0, ge=0, description="Requests decoding or in the model at once, per worker (threadpool slots); "
+                             "0 means the worker's share of the CPU cores (at least 1).")
 
+    def threads_per_worker(self) -> int:
+        """The onnxruntime intra-op threads of one worker: the setting, or the cores over the workers."""
+        return self.intra_op_threads or cores_per_worker(self.workers)
+
+    def inferences_per_worker(self) -> int:
+        """The requests one worker runs at once: the setting, or its share of the cores."""
+        return self.max_concurrent_inferences or cores_per_worker(self.workers)
+
+
+def cores_per_worker(workers: int, cores: int | None = None) -> int:
+    """The CPU cores (``os.cpu_count()`` unless given) shared out among ``workers``, at least 1."""
+    return max(1, (cores or os.cpu_count() or 1) // workers)
 
 @lru_cache(maxsize=1)
 def get_settings() -> Settings:

@@ -53,18 +53,39 @@ class PoseModel:
                                     name="k", top_k=self.top_k)
 
 
-def load_model(model_dir: str | os.PathLike, intra_op_threads: int = 0, inter_op_threads: int = 1) -> PoseModel:
-    """Check the card against the graph, open the serving session and warm it up.
+def session_options(intra_op_threads: int = 0, inter_op_threads: int = 1, execution_mode: str = "sequential",
+                    allow_spinning: bool = False) -> ort.SessionOptions:
+    """onnxruntime options of the serving session (the fields of the same names in ``config.Settings``).
+
+    ``intra_op_threads`` 0 lets onnxruntime choose; ``execution_mode`` is
+    "sequential" or "parallel" (independent branches at once, on
+    ``inter_op_threads``); without ``allow_spinning`` idle pool threads sleep
+    at once instead of spinning, which leaves the cores to the HTTP work.
+    """
+    modes = {"sequential": ort.ExecutionMode.ORT_SEQUENTIAL, "parallel": ort.ExecutionMode.ORT_PARALLEL}
+    if execution_mode not in modes:
+        raise ValueError(f"execution_mode {execution_mode!r} is not one of {sorted(modes)}")
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = intra_op_threads
+    options.inter_op_num_threads = inter_op_threads
+    options.execution_mode = modes[execution_mode]
+    spin = "1" if allow_spinning else "0"
+    options.add_session_config_entry("session.intra_op.allow_spinning", spin)
+    options.add_session_config_entry("session.inter_op.allow_spinning", spin)
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return options
+
+
+def load_model(model_dir: str | os.PathLike, intra_op_threads: int = 0, inter_op_threads: int = 1,
+               execution_mode: str = "sequential", allow_spinning: bool = False) -> PoseModel:
+    """Check the card against the graph, open the serving session (``session_options``) and warm it up.
 
     Raises shared.errors.ModelCardError when the artifact is missing or does
     not match its card.
     """
     model_dir = Path(model_dir)
     card = load_model_card(model_dir)
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = intra_op_threads
-    options.inter_op_num_threads = inter_op_threads
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options = session_options(intra_op_threads, inter_op_threads, execution_mode, allow_spinning)
     session = ort.InferenceSession(str(model_dir / ONNX_NAME), options, providers=["CPUExecutionProvider"])
     model = PoseModel(session, card)
     # The first run allocates and plans; do it now rather than in the first request.
