@@ -1,4 +1,4 @@
-"""The training CLI: ``python -m services.train {fit,eval,export,lift,average}``.
+"""The training CLI: ``python -m services.train {fit,eval,export,lift,average,quantize,optimize}``.
 
 ``fit`` takes one option per field of ``config.Settings`` (``--batch-size``,
 ``--shards DIR [DIR ...]``, ...); an option not given falls back to the
@@ -103,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
                             "the first gives the settings, classes and history")
     p_avg.add_argument("--out", type=Path, required=True, help="the checkpoint file to write (for export, eval, "
                                                                 "fit --init-from)")
+    from services.train.quantize import add_parsers
+
+    add_parsers(sub)
     return parser
 
 
@@ -167,6 +170,11 @@ def _run(name: str, args: dict, command: str) -> int:
         args["out"].parent.mkdir(parents=True, exist_ok=True)
         save_atomic(averaged, args["out"])
         print(json.dumps({"out": str(args["out"]), "averaged": [str(c) for c in args["checkpoints"]]}))
+        return 0
+    if name in ("quantize", "optimize"):
+        from services.train.quantize import run_command
+
+        print(json.dumps(run_command(name, args)))
         return 0
     from services.train.evaluate import read_metrics
     from services.train.export import export_model

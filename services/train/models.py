@@ -460,7 +460,15 @@ class ExportGraph(nn.Module):
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
         image = self.seen(image)
-        return self.answer(*self.net(image, heatmaps=True), image)
+        if not self.flip:
+            return self.answer(*self.net(image, heatmaps=True), image)
+        # The mirrored pass batched with the plain one: one run of the network over 2B images.
+        out, heatmaps = self.net(torch.cat([image, torch.flip(image, dims=[3])]), heatmaps=True)
+        out = out.reshape(2, -1, out.shape[1])
+        if heatmaps is not None:
+            heatmaps = heatmaps.reshape(2, -1, *heatmaps.shape[1:])
+            return self.decode(out[0], heatmaps[0], (out[1], heatmaps[1]))
+        return self.decode(out[0], None, (out[1], None))
 
     def seen(self, image: torch.Tensor) -> torch.Tensor:
         """(B, 3, 220, 220) -> the same as the net sees it: its centre enlarged by ``zoom`` (itself at 1)."""
@@ -470,6 +478,12 @@ class ExportGraph(nn.Module):
                ) -> tuple[torch.Tensor, ...]:
         """``forward`` given the net's pair (``heatmaps=True``) for ``image`` (the flip runs it once more),
         ``image`` as the net saw it (zoomed, with ``zoom``)."""
+        mirrored = self.net(torch.flip(image, dims=[3]), heatmaps=True) if self.flip else None
+        return self.decode(out, heatmaps, mirrored)
+
+    def decode(self, out: torch.Tensor, heatmaps: torch.Tensor | None,
+               mirrored: tuple[torch.Tensor, torch.Tensor | None] | None) -> tuple[torch.Tensor, ...]:
+        """``forward`` given the net's pair for the image and, with the flip, for its mirror image."""
         if not self.classifier:
             pose_3d, pose_2d = decode_regression(out)
             pose_2d = unzoom(pose_2d, self.zoom)
@@ -477,8 +491,8 @@ class ExportGraph(nn.Module):
             class_ids = (torch.zeros_like(out[:, :1]) - 1.0).to(torch.int64)
             return scores, class_ids, pose_3d.unsqueeze(1), pose_2d.unsqueeze(1)
         probs = torch.softmax(out, dim=1)
-        if self.flip:
-            out_m, heatmaps_m = self.net(torch.flip(image, dims=[3]), heatmaps=True)
+        if mirrored is not None:
+            out_m, heatmaps_m = mirrored
             # P(class k | image) from the mirror: P(mirror of k | mirrored image).
             probs = 0.5 * (probs + torch.softmax(out_m, dim=1)[:, self.mirror])
             if heatmaps is not None:

@@ -206,3 +206,46 @@ def answer_agreement(reference_dir: str | os.PathLike, model_dir: str | os.PathL
     return {"crops": int(len(crops)), "pose_2d_px": stats(d2), "pose_3d_mm": stats(d3),
             "top1_class_same": float(np.mean(ref["class_ids"] == got["class_ids"])),
             "top1_score_max_difference": float(np.abs(ref["scores"] - got["scores"]).max())}
+
+
+def add_parsers(sub) -> None:
+    """The ``quantize`` and ``optimize`` subcommands of ``python -m services.train``."""
+    p_q = sub.add_parser("quantize", help="an int8 copy of a model folder, calibrated on photo crops")
+    p_q.add_argument("--model", type=Path, required=True, help="the model folder to copy (model.onnx + model.json)")
+    p_q.add_argument("--out", type=Path, required=True, help="the model folder to write")
+    p_q.add_argument("--lsp", type=Path, required=True, help="an LSP-format folder whose photos calibrate")
+    p_q.add_argument("--include-ids", type=Path, help="JSON id list: calibrate on these photos only")
+    p_q.add_argument("--exclude-ids", type=Path, help="JSON id list: never on these (e.g. the held-out ones)")
+    p_q.add_argument("--count", type=int, default=200, help="calibration crops (default 200)")
+    p_q.add_argument("--seed", type=int, default=0, help="which photos are drawn")
+    p_q.add_argument("--method", choices=CALIBRATION_METHODS, default="minmax", help="how ranges are read")
+    p_q.add_argument("--reduce-range", action="store_true", help="7-bit weights")
+    p_q.add_argument("--quantize-all", dest="keep_float", action="store_const", const=(), default=KEEP_FLOAT,
+                     help="quantize the heatmap and class layers too (faster by little, less accurate)")
+    p_q.add_argument("--check", type=int, default=100,
+                     help="also measure the agreement with the source on this many other crops (0: no)")
+    p_o = sub.add_parser("optimize", help="a copy of a model folder with its graph optimised offline")
+    p_o.add_argument("--model", type=Path, required=True, help="the model folder to copy")
+    p_o.add_argument("--out", type=Path, required=True, help="the model folder to write")
+
+
+def run_command(name: str, args: dict) -> dict:
+    """Run ``quantize`` or ``optimize`` with the parsed options; returns what the CLI prints."""
+    from shared.sources import read_id_list
+
+    if name == "optimize":
+        card = optimize_model(args["model"], args["out"])
+        return {"out": str(args["out"]), "version": card["version"], "derived": card["derived"]}
+    include = read_id_list(args["include_ids"]) if args["include_ids"] else None
+    exclude = read_id_list(args["exclude_ids"]) if args["exclude_ids"] else None
+    crops = calibration_crops(args["lsp"], args["count"], args["seed"], include, exclude)
+    card = quantize_model(args["model"], args["out"], crops, method=args["method"],
+                          reduce_range=args["reduce_range"], keep_float=args["keep_float"])
+    result = {"out": str(args["out"]), "version": card["version"], "derived": card["derived"]}
+    if args["check"]:
+        # Other photos than the calibration's: another seed, the calibration ones left out.
+        check = calibration_crops(args["lsp"], args["check"] + args["count"], args["seed"] + 1, include, exclude)
+        calib = {c.tobytes() for c in crops}
+        check = np.stack([c for c in check if c.tobytes() not in calib][:args["check"]])
+        result["agreement"] = answer_agreement(args["model"], args["out"], check)
+    return result

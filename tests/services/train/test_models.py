@@ -267,11 +267,12 @@ def test_the_flip_averages_the_heatmap_scores_so_a_sure_pass_outvotes_a_hesitati
     image_scores = torch.tensor([[-9.0, 5.0, -9.0, -9.0]])   # cell 1
     mirror_scores = torch.tensor([[0.0, -9.0, 0.5, -9.0]])   # in the mirror's frame; back: cells 1 and 3
 
-    def forward(image, heatmaps=True):
-        mirrored = bool(image[0, 0, 0, 0] == 1.0)
-        h = torch.full((1, 14, 1, 4), -30.0)
-        h[0, 3 if mirrored else 2] = mirror_scores if mirrored else image_scores  # l_hip 3 -> r_hip 2
-        return torch.zeros(1, 2), h
+    def forward(image, heatmaps=True):  # per image of the batch: the plain pass and the mirrored one share it
+        h = torch.full((len(image), 14, 1, 4), -30.0)
+        for b in range(len(image)):
+            mirrored = bool(image[b, 0, 0, 0] == 1.0)
+            h[b, 3 if mirrored else 2] = mirror_scores if mirrored else image_scores  # l_hip 3 -> r_hip 2
+        return torch.zeros(len(image), 2), h
 
     net.forward = forward
     graph = models.ExportGraph(net, torch.zeros(2, 14, 3), torch.zeros(2, 14, 2), top_k=1, flip=True)
@@ -284,6 +285,24 @@ def test_the_flip_averages_the_heatmap_scores_so_a_sure_pass_outvotes_a_hesitati
     p = torch.softmax(torch.tensor([-9.0, 2.75, -9.0, -4.5]), 0)
     assert u == pytest.approx(float((p * torch.tensor([27.5, 82.5, 137.5, 192.5])).sum()) - 0.5, abs=1e-3)
     assert abs(u - 82.0) < 0.1  # the answers' mean would be about 103 px
+
+
+@pytest.mark.parametrize(("head", "zoom"), [("classifier", 1.0), ("hybrid", 1.0), ("hybrid", 1.1)])
+def test_the_flip_pass_batched_with_the_plain_one_answers_as_two_passes(head, zoom):
+    # forward runs the net once on [image, mirror]; answer (the training validation's path) runs it twice.
+    torch.manual_seed(2)
+    extra = {"context_blocks": 1, "refine_blocks": 1} if head == "hybrid" else {}
+    net = models.build_model("compact", head, 6, **extra).eval()
+    graph = models.ExportGraph(net, torch.randn(6, 14, 3) * 300, torch.rand(6, 14, 2) * 220, top_k=4,
+                               flip=True, zoom=zoom).eval()
+    x = torch.rand(3, 3, 220, 220) * 255
+    with torch.no_grad():
+        batched = graph(x)
+        seen = graph.seen(x)
+        two_passes = graph.answer(*net(seen, heatmaps=True), seen)
+    assert batched[0].shape == (3, 4) and batched[3].shape == (3, 4, 14, 2)
+    for got, want in zip(batched, two_passes):
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-3)
 
 
 @pytest.mark.parametrize("head", ["classifier", "hybrid"])
