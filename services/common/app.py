@@ -25,8 +25,11 @@ VERSION = shared.__version__
 Lifespan = Callable[[FastAPI], AbstractAsyncContextManager[None]]
 
 
-def app_settings(request: Request) -> BaseSettings:
-    """The Settings of the app answering ``request`` (read at its start-up)."""
+async def app_settings(request: Request) -> BaseSettings:
+    """The Settings of the app answering ``request`` (read at its start-up).
+
+    ``async`` only so that FastAPI calls it on the event loop: a plain ``def``
+    dependency costs a hop to the threadpool and back on every request."""
     return request.app.state.settings
 
 

@@ -30,7 +30,7 @@ from shared.modelcard import MAX_TOP_K
 MAX_PAD = 10.0
 
 
-def get_model(request: Request) -> PoseModel:
+async def get_model(request: Request) -> PoseModel:  # async: no threadpool hop (app_settings)
     model = getattr(request.app.state, "model", None)
     if model is None:
         raise RequestProblem("model-not-loaded", "the model is not loaded")
@@ -46,7 +46,7 @@ PadQuery = Annotated[float, Query(ge=1.0, le=MAX_PAD, description=(
     f"detector box. At most {MAX_PAD}."))]
 
 
-def checked_k(model: ModelDep, k: KQuery = 5) -> int:
+async def checked_k(model: ModelDep, k: KQuery = 5) -> int:
     """``k``, once checked against the loaded model's top_k (422 invalid-input beyond it)."""
     model.check_k(k)
     return k
