@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -31,4 +32,31 @@ def test_reads_the_infer_prefix(monkeypatch: pytest.MonkeyPatch, tmp_path: Path)
 def test_refuses_nonsense(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("INFER_MAX_UPLOAD_BYTES", "-1")
     with pytest.raises(ValidationError, match="max_upload_bytes"):
+        Settings()
+
+
+def test_the_cores_are_shared_out_among_the_workers(monkeypatch: pytest.MonkeyPatch) -> None:
+    from services.infer.config import cores_per_worker
+
+    assert [cores_per_worker(w, cores=8) for w in (1, 2, 3, 8, 16)] == [8, 4, 2, 1, 1]
+    for key in ("INFER_WORKERS", "INFER_INTRA_OP_THREADS", "INFER_MAX_CONCURRENT_INFERENCES"):
+        monkeypatch.delenv(key, raising=False)
+    cores = os.cpu_count() or 1
+    settings = Settings()
+    assert (settings.workers, settings.execution_mode, settings.allow_spinning) == (1, "sequential", False)
+    assert settings.threads_per_worker() == cores and settings.inferences_per_worker() == cores
+    monkeypatch.setenv("INFER_WORKERS", str(2 * cores))
+    assert Settings().threads_per_worker() == 1 and Settings().inferences_per_worker() == 1
+    monkeypatch.setenv("INFER_INTRA_OP_THREADS", "3")
+    monkeypatch.setenv("INFER_MAX_CONCURRENT_INFERENCES", "5")
+    assert (Settings().threads_per_worker(), Settings().inferences_per_worker()) == (3, 5)
+
+
+def test_refuses_an_unknown_execution_mode_and_no_workers(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("INFER_EXECUTION_MODE", "fastest")
+    with pytest.raises(ValidationError, match="execution_mode"):
+        Settings()
+    monkeypatch.delenv("INFER_EXECUTION_MODE")
+    monkeypatch.setenv("INFER_WORKERS", "0")
+    with pytest.raises(ValidationError, match="workers"):
         Settings()

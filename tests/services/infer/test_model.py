@@ -70,3 +70,27 @@ def test_render_estimate_layout(model, k: int, shape: tuple) -> None:
     assert picture.shape == shape and picture.dtype == np.uint8
     # The right-hand panel is not blank: skeletons were drawn.
     assert (picture[:, -326:] != 255).any()
+
+
+def test_session_options_carry_the_settings() -> None:
+    import onnxruntime as ort
+
+    from services.infer.model import session_options
+
+    options = session_options(intra_op_threads=3, inter_op_threads=2, execution_mode="parallel")
+    assert (options.intra_op_num_threads, options.inter_op_num_threads) == (3, 2)
+    assert options.execution_mode == ort.ExecutionMode.ORT_PARALLEL
+    assert options.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+    spinning = session_options(allow_spinning=True)
+    assert spinning.get_session_config_entry("session.intra_op.allow_spinning") == "1"
+    assert spinning.execution_mode == ort.ExecutionMode.ORT_SEQUENTIAL
+    with pytest.raises(ValueError, match="execution_mode"):
+        session_options(execution_mode="fastest")
+
+
+def test_a_parallel_session_answers_as_a_sequential_one(model, model_dir: Path) -> None:
+    parallel = load_model(model_dir, intra_op_threads=1, inter_op_threads=2, execution_mode="parallel",
+                          allow_spinning=True)
+    batch = np.random.default_rng(0).uniform(0, 255, (3, 3, 220, 220)).astype(np.float32)
+    for name, value in model.predict(batch).items():
+        np.testing.assert_allclose(parallel.predict(batch)[name], value, rtol=1e-6)
