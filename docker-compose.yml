@@ -71,10 +71,11 @@ services:
     build:
       context: .
       dockerfile: services/infer/Dockerfile
-    command: ["uvicorn", "services.infer.app:app", "--host", "0.0.0.0", "--port", "8000"]
+    command: ["python", "-m", "services.infer", "--host", "0.0.0.0", "--port", "8000", "--no-access-log"]
     environment:
       INFER_MODEL_DIR: ${INFER_MODEL_DIR:-/app/models/default}
-      INFER_INTRA_OP_THREADS: ${INFER_INTRA_OP_THREADS:-2}
+      # Server processes; each takes its share of the CPU cores as onnxruntime threads (services/infer/config.py).
+      INFER_WORKERS: ${INFER_WORKERS:-1}
     ports:
       - "8000:8000"
     volumes:
