@@ -14,20 +14,23 @@ For each ``--model-dir`` it starts the served entry point,
 ``python -m services.infer`` (its settings from the environment, plus
 ``--server-env NAME=VALUE``), on a free loopback port, and runs each level
 of ``--concurrency``: that many client threads, each with its own keep-alive
-connection, posting the crops in turn for ``--duration`` seconds after a
+connection (``http.client``, the bodies built beforehand), posting the crops in turn for ``--duration`` seconds after a
 warm-up. Latencies are end to end, as the clients see them. MediaPipe runs
 in-process in its own venv (``--mediapipe-python``, made by
 ``scripts/mediapipe_baseline.sh``; ``benchmarks.mediapipe_speed``), one image
 at a time, on the same JPEGs. It prints a table (p50, p90, p99, requests/s,
 errors), the ratio of each model's p50 at concurrency 1 to BlazePose's p50,
 the targets (ratio <= 0.25; >= 100 requests/s at concurrency 8 with no
-errors) and whether they hold, the command, commit, date, CPU and load
+errors), the CPU time per request of the server's processes and of the
+clients while each level ran (what the cores would allow, were nothing else
+running) and whether they hold, the command, commit, date, CPU and load
 average; ``--out`` writes the same text to a file.
 """
 
 from __future__ import annotations
 
 import argparse
+import http.client
 import json
 import os
 import platform
@@ -39,12 +42,13 @@ import threading
 import time
 from contextlib import nullcontext
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import cv2
 import httpx
 import numpy as np
 
-from scripts.processes import free_port, http_server
+from scripts.processes import free_port, http_server, tree_cpu_seconds
 
 REPO = Path(__file__).resolve().parents[1]
 TARGET_RATIO_AT_1 = 0.25
@@ -81,12 +85,25 @@ def photo_crop_jpegs(lsp: Path, include_ids: Path | None, count: int, seed: int 
 
 
 def served(model_dir: Path, server_env: dict[str, str]):
-    """``python -m services.infer`` over model_dir on a free port (a context manager yielding its base URL)."""
+    """``python -m services.infer`` over model_dir on a free port (a context manager yielding its base URL
+    and process)."""
     port = free_port()
     args = [sys.executable, "-m", "services.infer", "--port", str(port), "--log-level", "warning",
             "--no-access-log"]
     return http_server(args, port, {"INFER_MODEL_DIR": str(model_dir), **server_env}, "/readyz",
                        timeout_s=180.0, log=Path(os.devnull))
+
+
+BOUNDARY = "infer-load-boundary-7d1f"
+MULTIPART_HEADERS = {"Content-Type": f"multipart/form-data; boundary={BOUNDARY}"}
+
+
+def multipart_body(jpeg: bytes) -> bytes:
+    """The multipart/form-data body of one upload (field ``image``), built once per crop so that the
+    clients, which share the machine with the server, spend as little CPU as they can."""
+    head = (f"--{BOUNDARY}\r\nContent-Disposition: form-data; name=\"image\"; filename=\"crop.jpg\"\r\n"
+            "Content-Type: image/jpeg\r\n\r\n").encode()
+    return head + jpeg + f"\r\n--{BOUNDARY}--\r\n".encode()
 
 
 def percentiles(latencies_ms: list[float]) -> dict:
@@ -95,35 +112,55 @@ def percentiles(latencies_ms: list[float]) -> dict:
     return {f"p{q}_ms": round(float(v), 2) for q, v in zip((50, 90, 99), values)}
 
 
-def run_level(base: str, jpegs: list[bytes], concurrency: int, duration_s: float, warmup_s: float) -> dict:
-    """Run one level of concurrency; return its statistics (latencies in ms)."""
+def run_level(base: str, jpegs: list[bytes], concurrency: int, duration_s: float, warmup_s: float,
+              server_pid: int | None = None) -> dict:
+    """Run one level of concurrency; return its statistics (latencies in ms).
+
+    With ``server_pid`` it also reports the CPU time per request of the
+    server's processes and of the clients (this process) while it ran.
+    """
     latencies: list[list[float]] = [[] for _ in range(concurrency)]
     errors = [0] * concurrency
     start_at = time.perf_counter() + warmup_s
     stop_at = start_at + duration_s
 
+    bodies = [multipart_body(jpeg) for jpeg in jpegs]
+    url = urlsplit(base)
+
     def client(i: int) -> None:
         n = i  # each client starts at another crop
-        with httpx.Client(base_url=base, timeout=30.0) as c:
-            while (now := time.perf_counter()) < stop_at:
-                files = {"image": ("crop.jpg", jpegs[n % len(jpegs)], "image/jpeg")}
-                n += 1
-                try:
-                    ok = c.post("/estimate", files=files).status_code == 200
-                except httpx.HTTPError:
-                    ok = False
-                if now >= start_at:  # requests begun during the warm-up are not counted
-                    latencies[i].append((time.perf_counter() - now) * 1e3)
-                    errors[i] += not ok
+        conn = http.client.HTTPConnection(url.hostname, url.port, timeout=30.0)
+        while (now := time.perf_counter()) < stop_at:
+            body = bodies[n % len(bodies)]
+            n += 1
+            try:
+                conn.request("POST", "/estimate", body, MULTIPART_HEADERS)
+                response = conn.getresponse()
+                response.read()
+                ok = response.status == 200
+            except (OSError, http.client.HTTPException):
+                ok = False
+                conn.close()  # the next request opens a new connection
+            if now >= start_at:  # requests begun during the warm-up are not counted
+                latencies[i].append((time.perf_counter() - now) * 1e3)
+                errors[i] += not ok
+        conn.close()
 
     workers = [threading.Thread(target=client, args=(i,)) for i in range(concurrency)]
     for w in workers:
         w.start()
+    time.sleep(max(0.0, start_at - time.perf_counter()))
+    cpu_at_start = (tree_cpu_seconds(server_pid) if server_pid else 0.0, time.process_time())
     for w in workers:
         w.join()
+    cpu_at_end = (tree_cpu_seconds(server_pid) if server_pid else 0.0, time.process_time())
     lat = [x for per_client in latencies for x in per_client]
-    return {"concurrency": concurrency, "requests": len(lat), "errors": int(sum(errors)),
-            "requests_per_s": round(len(lat) / duration_s, 1), **percentiles(lat)}
+    result = {"concurrency": concurrency, "requests": len(lat), "errors": int(sum(errors)),
+              "requests_per_s": round(len(lat) / duration_s, 1), **percentiles(lat)}
+    if server_pid and lat:
+        result["server_cpu_ms"] = round((cpu_at_end[0] - cpu_at_start[0]) * 1e3 / len(lat), 2)
+        result["client_cpu_ms"] = round((cpu_at_end[1] - cpu_at_start[1]) * 1e3 / len(lat), 2)
+    return result
 
 
 def run_mediapipe(python: Path, jpegs: list[bytes], duration_s: float, warmup_s: float) -> dict:
@@ -159,11 +196,13 @@ def machine() -> dict:
 
 def format_table(rows: list[dict]) -> str:
     """One line per row: what ran, the concurrency, requests, errors, requests/s and the percentiles."""
-    head = ("what", "concurrency", "requests", "errors", "req/s", "p50 ms", "p90 ms", "p99 ms")
-    keys = ("what", "concurrency", "requests", "errors", "requests_per_s", "p50_ms", "p90_ms", "p99_ms")
+    head = ("what", "concurrency", "requests", "errors", "req/s", "p50 ms", "p90 ms", "p99 ms", "server cpu",
+            "client cpu")
+    keys = ("what", "concurrency", "requests", "errors", "requests_per_s", "p50_ms", "p90_ms", "p99_ms",
+            "server_cpu_ms", "client_cpu_ms")
     width = max(len(r["what"]) for r in rows) if rows else 4
     lines = ["  ".join([f"{head[0]:<{width}}", *(f"{h:>11}" for h in head[1:])])]
-    lines += ["  ".join([f"{r['what']:<{width}}", *(f"{r[k]!s:>11}" for k in keys[1:])]) for r in rows]
+    lines += ["  ".join([f"{r['what']:<{width}}", *(f"{r.get(k, '-')!s:>11}" for k in keys[1:])]) for r in rows]
     return "\n".join(lines)
 
 
@@ -176,6 +215,11 @@ def judge(results: dict[str, list[dict]], mediapipe: dict | None) -> dict:
         if 1 in by_c and mediapipe is not None:
             verdict["ratio_p50_at_1"] = round(by_c[1]["p50_ms"] / mediapipe["p50_ms"], 3)
             verdict["ratio_holds"] = verdict["ratio_p50_at_1"] <= TARGET_RATIO_AT_1 and by_c[1]["errors"] == 0
+        if 8 in by_c and "server_cpu_ms" in by_c[8]:
+            # What the CPU time per request allows on the machine's cores were nothing else running.
+            per_request = by_c[8]["server_cpu_ms"] + by_c[8]["client_cpu_ms"]
+            verdict["cpu_ms_per_request_at_8"] = round(per_request, 2)
+            verdict["requests_per_s_the_cpu_allows"] = round((os.cpu_count() or 1) * 1e3 / per_request, 1)
         if 8 in by_c:
             verdict["rps_at_8_holds"] = by_c[8]["requests_per_s"] >= TARGET_RPS_AT_8 and by_c[8]["errors"] == 0
         verdicts[model] = verdict
@@ -212,6 +256,10 @@ def report(args: argparse.Namespace, argv: list[str], info: dict, crops: str, re
         if "rps_at_8_holds" in verdict:
             lines.append(f"{model}: concurrency 8 target >= {TARGET_RPS_AT_8:g} requests/s with no errors: "
                          f"{'holds' if verdict['rps_at_8_holds'] else 'misses'}")
+        if "cpu_ms_per_request_at_8" in verdict:
+            lines.append(f"{model}: {verdict['cpu_ms_per_request_at_8']} CPU ms per request at concurrency 8 "
+                         f"(server and clients): at most {verdict['requests_per_s_the_cpu_allows']} requests/s "
+                         f"on {os.cpu_count()} otherwise idle cores")
     lines.append(json.dumps({**info, "crops": crops, "duration_s": args.duration, "results": results,
                              "mediapipe": mediapipe, "verdicts": verdicts,
                              "models": {m: {"id": c.get("id"), "version": c.get("version")} for m, c in cards.items()}}))
@@ -265,9 +313,10 @@ def main(argv: list[str] | None = None) -> None:
     targets = [(args.url, None)] if args.url else [(None, m) for m in (args.model_dir or [REPO / "models/default"])]
     for url, model_dir in targets:
         name = url or os.path.relpath(model_dir, REPO)
-        with (nullcontext(url) if url else served(model_dir, server_env)) as base:
+        with (nullcontext((url, None)) if url else served(model_dir, server_env)) as (base, proc):
             cards[name] = httpx.get(base + "/model", timeout=10).json()
-            results[name] = [run_level(base, jpegs, c, args.duration, args.warmup) for c in levels]
+            pid = proc.pid if proc is not None else None
+            results[name] = [run_level(base, jpegs, c, args.duration, args.warmup, pid) for c in levels]
     text = report(args, argv, info, crops, results, cards, mediapipe)
     print(text)
     if args.out is not None:

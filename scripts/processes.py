@@ -72,14 +72,15 @@ def uvicorn_server(app: str, env: dict[str, str] | None = None, ready_path: str 
     port = free_port()
     args = [sys.executable, "-m", "uvicorn", app, "--host", "127.0.0.1", "--port", str(port),
             "--log-level", "warning", *extra]
-    with http_server(args, port, env, ready_path, timeout_s, log) as base:
+    with http_server(args, port, env, ready_path, timeout_s, log) as (base, _):
         yield base
 
 
 @contextmanager
 def http_server(args: Sequence[str], port: int, env: dict[str, str] | None = None, ready_path: str = "/healthz",
-                timeout_s: float = 60.0, log: Path | None = None) -> Iterator[str]:
-    """Run the server command ``args`` (listening on 127.0.0.1:``port``) as ``uvicorn_server`` runs uvicorn."""
+                timeout_s: float = 60.0, log: Path | None = None) -> Iterator[tuple[str, subprocess.Popen]]:
+    """Run the server command ``args`` (listening on 127.0.0.1:``port``) as ``uvicorn_server`` runs uvicorn;
+    yields (its base URL, its process)."""
     with child_process(args, env, log) as proc:
         base = f"http://127.0.0.1:{port}"
         deadline = time.monotonic() + timeout_s
@@ -95,4 +96,20 @@ def http_server(args: Sequence[str], port: int, env: dict[str, str] | None = Non
             if time.monotonic() > deadline:
                 raise RuntimeError(f"{' '.join(args[:3])} did not answer {ready_path} within {timeout_s} s")
             time.sleep(0.1)
-        yield base
+        yield base, proc
+
+
+def tree_cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a live process and its live descendants so far (Linux ``/proc``)."""
+    ticks = os.sysconf("SC_CLK_TCK")
+    total, todo = 0.0, [pid]
+    while todo:
+        current = todo.pop()
+        try:
+            fields = Path(f"/proc/{current}/stat").read_text().rsplit(")", 1)[1].split()
+            kids = Path(f"/proc/{current}/task/{current}/children").read_text().split()
+        except OSError:  # gone meanwhile
+            continue
+        total += (int(fields[11]) + int(fields[12])) / ticks  # utime, stime (fields 14, 15 of stat)
+        todo += [int(k) for k in kids]
+    return total

@@ -31,7 +31,7 @@ def serve_args(port: int, *extra: str) -> list[str]:
 def test_the_entry_point_runs_the_workers_of_its_settings(model_dir: Path) -> None:
     port = free_port()
     env = {"INFER_MODEL_DIR": str(model_dir), "INFER_WORKERS": "2"}
-    with http_server(serve_args(port, "--no-access-log"), port, env, "/readyz", timeout_s=120.0) as base:
+    with http_server(serve_args(port, "--no-access-log"), port, env, "/readyz", timeout_s=120.0) as (base, _):
         answers = [httpx.post(base + "/estimate", params={"k": 2},
                               files={"image": ("c.png", encode(example_crop()), "image/png")}, timeout=30)
                    for _ in range(4)]
@@ -46,7 +46,7 @@ def test_the_entry_point_runs_the_workers_of_its_settings(model_dir: Path) -> No
 def test_the_workers_option_overrides_the_setting(model_dir: Path) -> None:
     port = free_port()
     env = {"INFER_MODEL_DIR": str(model_dir), "INFER_WORKERS": "3"}
-    with http_server(serve_args(port, "--workers", "1"), port, env, "/readyz", timeout_s=120.0) as base:
+    with http_server(serve_args(port, "--workers", "1"), port, env, "/readyz", timeout_s=120.0) as (base, _):
         assert httpx.get(base + "/readyz", timeout=10).json() == {"status": "ready"}
         supervisor = next(p for p in children_of_this_test() if str(port) in cmdline(p))
         assert not [p for p in children(supervisor) if "spawn_main" in cmdline(p)]  # it serves itself
