@@ -74,8 +74,9 @@ services:
     command: ["python", "-m", "services.infer", "--host", "0.0.0.0", "--port", "8000", "--no-access-log"]
     environment:
       INFER_MODEL_DIR: ${INFER_MODEL_DIR:-/app/models/default}
-      # Server processes; each takes its share of the CPU cores as onnxruntime threads (services/infer/config.py).
-      INFER_WORKERS: ${INFER_WORKERS:-1}
+      # Server processes (0: one per CPU core); each takes its share of the cores as onnxruntime
+      # threads (services/infer/config.py).
+      INFER_WORKERS: ${INFER_WORKERS:-0}
     ports:
       - "8000:8000"
     volumes:

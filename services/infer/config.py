@@ -33,7 +33,9 @@ class Settings(BaseSettings):
         description="Largest width * height of an upload, read from its header before decoding (422).")
     min_side: int = Field(8, ge=1, description="Smallest accepted width and height in px (422).")
     workers: int = Field(
-        1, ge=1, description="Server processes of ``python -m services.infer``, each with its own session.")
+        0, ge=0, description="Server processes of ``python -m services.infer``, each with its own session; "
+                             "0 means one per CPU core (each then runs one graph at a time on one thread, "
+                             "which on a small machine gives more requests/s than threads sharing cores).")
     intra_op_threads: int = Field(
         0, ge=0, description="onnxruntime threads inside one operator, per worker; 0 means the CPU cores "
                              "shared out among the workers (at least 1).")
@@ -49,13 +51,19 @@ class Settings(BaseSettings):
         0, ge=0, description="Requests decoding or in the model at once, per worker (threadpool slots); "
                              "0 means the worker's share of the CPU cores (at least 1).")
 
+    def worker_count(self) -> int:
+        """The server processes: the setting, or one per CPU core."""
+        return self.workers or os.cpu_count() or 1
+
+    # ``python -m services.infer`` sets INFER_WORKERS to the processes it starts, so each knows its share;
+    # a process started otherwise (plain ``uvicorn``) with workers 0 counts as the only one.
     def threads_per_worker(self) -> int:
         """The onnxruntime intra-op threads of one worker: the setting, or the cores over the workers."""
-        return self.intra_op_threads or cores_per_worker(self.workers)
+        return self.intra_op_threads or cores_per_worker(self.workers or 1)
 
     def inferences_per_worker(self) -> int:
         """The requests one worker runs at once: the setting, or its share of the cores."""
-        return self.max_concurrent_inferences or cores_per_worker(self.workers)
+        return self.max_concurrent_inferences or cores_per_worker(self.workers or 1)
 
 
 def cores_per_worker(workers: int, cores: int | None = None) -> int:

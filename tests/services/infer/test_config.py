@@ -43,8 +43,12 @@ def test_the_cores_are_shared_out_among_the_workers(monkeypatch: pytest.MonkeyPa
         monkeypatch.delenv(key, raising=False)
     cores = os.cpu_count() or 1
     settings = Settings()
-    assert (settings.workers, settings.execution_mode, settings.allow_spinning) == (1, "sequential", False)
+    assert (settings.workers, settings.execution_mode, settings.allow_spinning) == (0, "sequential", False)
+    assert settings.worker_count() == cores  # the entry point starts one worker per core...
+    # ...and tells them (INFER_WORKERS); a process not told so counts as the only one.
     assert settings.threads_per_worker() == cores and settings.inferences_per_worker() == cores
+    monkeypatch.setenv("INFER_WORKERS", str(cores))
+    assert Settings().threads_per_worker() == 1 and Settings().inferences_per_worker() == 1
     monkeypatch.setenv("INFER_WORKERS", str(2 * cores))
     assert Settings().threads_per_worker() == 1 and Settings().inferences_per_worker() == 1
     monkeypatch.setenv("INFER_INTRA_OP_THREADS", "3")
@@ -57,6 +61,6 @@ def test_refuses_an_unknown_execution_mode_and_no_workers(monkeypatch: pytest.Mo
     with pytest.raises(ValidationError, match="execution_mode"):
         Settings()
     monkeypatch.delenv("INFER_EXECUTION_MODE")
-    monkeypatch.setenv("INFER_WORKERS", "0")
+    monkeypatch.setenv("INFER_WORKERS", "-1")
     with pytest.raises(ValidationError, match="workers"):
         Settings()
