@@ -15,7 +15,9 @@ OPENBLAS_NUM_THREADS=1 "$PY" -m benchmarks.synth_workers_bench | tee "$out/synth
     | tee "$out/train_precision.txt"
 "$PY" -m benchmarks.train_bench --archs compact --steps 10 --batch-size 64 --num-classes 1000 --precision bf16 \
     --context-blocks 0 3 --backbone-blocks 0 1 2 | tee "$out/train_grown.txt"
-"$PY" -m benchmarks.infer_load --model-dir models/default --duration 10 | tee "$out/infer_load.txt"
+[ -x .venv-mediapipe/bin/python ] || scripts/mediapipe_baseline.sh  # BlazePose: the yardstick of the speed table
+"$PY" -m benchmarks.infer_load --lsp ../shared/data/lspet --include-ids recipes/default/val_ids.json \
+    --model-dir models/default --duration 10 --out "$out/infer_load.txt"
 "$PY" -m benchmarks.pose_coverage --k 500 1000 2000 | tee "$out/pose_coverage.txt"
 "$PY" -m benchmarks.crop_variants --model-dir models/default | tee "$out/crop_variants.txt"
 "$PY" -m benchmarks.flip_decodes --weights models/default/weights.pt | tee "$out/flip_decodes.txt"
