@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import http.client
+import importlib.util
 import json
 import os
 import platform
@@ -189,9 +190,12 @@ def machine() -> dict:
     except OSError:
         pass
     dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    # The server runs on this python: whether uvicorn finds its C parser and loop here.
+    fast = {name: importlib.util.find_spec(name) is not None for name in ("httptools", "uvloop")}
     return {"commit": git("rev-parse", "--short=12", "HEAD") + ("+changes" if dirty else ""),
             "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "cpu": cpu, "cpus": os.cpu_count(),
-            "load_average": [round(x, 2) for x in os.getloadavg()], "python": platform.python_version()}
+            "load_average": [round(x, 2) for x in os.getloadavg()], "python": platform.python_version(),
+            "uvicorn_extras": fast}
 
 
 def format_table(rows: list[dict]) -> str:
@@ -240,7 +244,8 @@ def report(args: argparse.Namespace, argv: list[str], info: dict, crops: str, re
              f"load average at the start {info['load_average']}, at the end "
              f"{[round(x, 2) for x in os.getloadavg()]}",
              f"crops: {crops}; {args.duration:g} s per level after {args.warmup:g} s of warm-up; "
-             f"server settings: {args.server_env or 'the INFER_* defaults'}"]
+             f"server settings: {args.server_env or 'the INFER_* defaults'}; uvicorn's httptools and uvloop "
+             f"installed: {info['uvicorn_extras']}"]
     lines += [f"{model}: {card.get('id')} {card.get('version')}" + (
         f" ({card['derived']['step']} of {card['derived']['from_version']})" if "derived" in card else "")
         for model, card in cards.items()]
