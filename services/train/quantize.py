@@ -115,8 +115,13 @@ def quantize_graph(src: str | os.PathLike, dst: str | os.PathLike, crops: np.nda
     dst.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=dst.parent) as tmp:
         prepared = Path(tmp) / "prepared.onnx"
-        # Shape inference and the basic rewrites first, as onnxruntime's quantizer asks.
-        quant_pre_process(str(src), str(prepared))
+        # Shape inference and the basic rewrites first, as onnxruntime's quantizer asks. Its symbolic
+        # shape inference asserts on some reshapes of dynamic rank (a lifting network's); ONNX's own
+        # shape inference then does, as the convolutions' shapes are all it needs.
+        try:
+            quant_pre_process(str(src), str(prepared))
+        except AssertionError:
+            quant_pre_process(str(src), str(prepared), skip_symbolic_shape=True)
         excluded = float_nodes(prepared, keep_float)
         extra = {"CalibPercentile": percentile} if method == "percentile" else {}
         out = dst.with_name(f"{dst.name}.tmp-{os.getpid()}")
