@@ -72,7 +72,7 @@ def test_render_estimate_layout(model, k: int, shape: tuple) -> None:
     assert (picture[:, -326:] != 255).any()
 
 
-def test_session_options_carry_the_settings() -> None:
+def test_session_options_hold_the_settings() -> None:
     import onnxruntime as ort
 
     from services.infer.model import session_options
