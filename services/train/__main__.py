@@ -24,6 +24,7 @@ from pydantic import ValidationError
 from shared.errors import PoseError
 from shared.sources import parse_source_arg
 from services.train.config import Settings
+from services.train.quantize import add_parsers as add_speed_parsers, run_command as run_speed_command
 
 
 def _add_settings_options(parser: argparse.ArgumentParser, only: tuple[str, ...] | None = None) -> None:
@@ -103,9 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
                             "the first gives the settings, classes and history")
     p_avg.add_argument("--out", type=Path, required=True, help="the checkpoint file to write (for export, eval, "
                                                                 "fit --init-from)")
-    from services.train.quantize import add_parsers
-
-    add_parsers(sub)
+    add_speed_parsers(sub)
     return parser
 
 
@@ -172,9 +171,7 @@ def _run(name: str, args: dict, command: str) -> int:
         print(json.dumps({"out": str(args["out"]), "averaged": [str(c) for c in args["checkpoints"]]}))
         return 0
     if name in ("quantize", "optimize"):
-        from services.train.quantize import run_command
-
-        print(json.dumps(run_command(name, args)))
+        print(json.dumps(run_speed_command(name, args)))
         return 0
     from services.train.evaluate import read_metrics
     from services.train.export import export_model
