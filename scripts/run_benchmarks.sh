@@ -18,7 +18,9 @@ OPENBLAS_NUM_THREADS=1 stamp synth_bench.txt "$PY" -m benchmarks.synth_bench --p
 OPENBLAS_NUM_THREADS=1 stamp synth_workers.txt "$PY" -m benchmarks.synth_workers_bench
 stamp train_speed.txt "$PY" -m benchmarks.train_bench --archs compact --steps 10 --batch-size 64 --num-classes 1000 \
     --precision fp32 bf16 --context-blocks 3 --backbone-blocks 2 --global-context 1 --refine-blocks 0 3
-stamp infer_load.txt "$PY" -m benchmarks.infer_load --model-dir models/default --duration 10
+[ -x .venv-mediapipe/bin/python ] || scripts/mediapipe_baseline.sh  # BlazePose: the yardstick of the speed table
+"$PY" -m benchmarks.infer_load --lsp ../shared/data/lspet --include-ids recipes/default/val_ids.json \
+    --model-dir models/default --duration 10 --out "$out/infer_load.txt"
 stamp pose_coverage.txt "$PY" -m benchmarks.pose_coverage --k 500 1000 2000
 stamp crop_variants.txt "$PY" -m benchmarks.crop_variants --model-dir models/default
 stamp flip_decodes.txt "$PY" -m benchmarks.flip_decodes --weights models/default/weights.pt

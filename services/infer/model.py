@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import onnxruntime as ort
 
-from services.common.onnx_model import open_session
+from services.common.onnx_model import open_session, session_options
 from shared.camera import CROP_SIZE
 from shared.errors import InvalidInputError
 from services.infer.decoding import decode_upload
@@ -54,13 +54,15 @@ class PoseModel:
                                     name="k", top_k=self.top_k)
 
 
-def load_model(model_dir: str | os.PathLike, intra_op_threads: int = 0, inter_op_threads: int = 1) -> PoseModel:
-    """Check the card against the graph, open the serving session and warm it up.
+def load_model(model_dir: str | os.PathLike, intra_op_threads: int = 0, inter_op_threads: int = 1,
+               execution_mode: str = "sequential", allow_spinning: bool = False) -> PoseModel:
+    """Check the card against the graph, open the serving session (``session_options``) and warm it up.
 
     Raises shared.errors.ModelCardError when the artifact is missing or does
     not match its card.
     """
-    card, session = open_session(model_dir, intra_op_threads, inter_op_threads)
+    card, session = open_session(model_dir, session_options(intra_op_threads, inter_op_threads, execution_mode,
+                                                            allow_spinning))
     model = PoseModel(session, card)
     # The first run allocates and plans; do it now rather than in the first request.
     model.predict(np.zeros((1, 3, CROP_SIZE, CROP_SIZE), np.float32))

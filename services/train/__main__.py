@@ -1,4 +1,4 @@
-"""The training CLI: ``python -m services.train {fit,eval,export,lift,average}``.
+"""The training CLI: ``python -m services.train {fit,eval,export,lift,average,quantize,optimize}``.
 
 ``fit`` takes one option per field of ``config.Settings`` (``--batch-size``,
 ``--shards DIR [DIR ...]``, ...); an option not given falls back to the
@@ -24,6 +24,7 @@ from pydantic import ValidationError
 from services.common.cli import source_arg
 from services.train.config import Settings
 from services.train.heldout import add_heldout_options, run_heldout_from_args
+from services.train.quantize import add_parsers as add_speed_parsers, run_command as run_speed_command
 from shared.errors import PoseError
 
 
@@ -105,6 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
                             "the first gives the settings, classes and history")
     p_avg.add_argument("--out", type=Path, required=True, help="the checkpoint file to write (for export, eval, "
                                                                 "fit --init-from)")
+    add_speed_parsers(sub)
     return parser
 
 
@@ -181,6 +183,9 @@ def _run(name: str, args: dict, command: str) -> int:
         args["out"].parent.mkdir(parents=True, exist_ok=True)
         save_atomic(averaged, args["out"])
         print(json.dumps({"out": str(args["out"]), "averaged": [str(c) for c in args["checkpoints"]]}))
+        return 0
+    if name in ("quantize", "optimize"):
+        print(json.dumps(run_speed_command(name, args)))
         return 0
     from services.train.evaluation import read_metrics
     from services.train.export import export_model

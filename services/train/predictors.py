@@ -14,7 +14,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from services.common.onnx_model import open_session
+from services.common.onnx_model import open_session, session_options
 from services.train.checkpoint import graph_from_checkpoint, load_checkpoint
 from shared.annotations import coco_to_lsp
 from shared.errors import InvalidInputError, ShapeError
@@ -36,7 +36,7 @@ class OnnxPredictor:
     """The shipped artifact: ``model.onnx`` under onnxruntime, checked against its card."""
 
     def __init__(self, model_dir: str | os.PathLike, threads: int = 2) -> None:
-        self.card, self.session = open_session(model_dir, threads, 1)
+        self.card, self.session = open_session(model_dir, session_options(threads, 1))
         self.name = f"onnx:{self.card['id']}"
         self.top_k = int(self.card["top_k"])
 
