@@ -56,7 +56,8 @@ def test_make_setup_installs_from_the_hashed_lock():
 @pytest.mark.parametrize("name,source", sorted(LOCKS.items()))
 def test_lock_pins_every_package_with_hashes(name, source):
     text = (REPO / "requirements" / "lock" / f"{name}.txt").read_text()
-    entries = re.findall(r"^([A-Za-z0-9_.\-]+)==(\S+)((?:\s*\\\n\s+--hash=sha256:[0-9a-f]{64})+)", text, re.M)
+    entries = re.findall(r"^([A-Za-z0-9_.\-]+)==(\S+)(?: ; [^\\\n]+)?((?:\s*\\\n\s+--hash=sha256:[0-9a-f]{64})+)",
+                         text, re.M)  # an environment marker (``; sys_platform != "win32"``) may follow the pin
     pinned = {n.lower().replace("_", "-") for n, _, _ in entries}
     lines = [line for line in text.splitlines() if line and not line.startswith((" ", "#"))]
     assert len(lines) == len(entries), "every requirement is name==version with --hash lines"

@@ -47,14 +47,8 @@ def _add_settings_options(parser: argparse.ArgumentParser, only: tuple[str, ...]
         parser.add_argument("--" + name.replace("_", "-"), dest=name, **kwargs)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m services.train", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    p_fit = sub.add_parser("fit", help="train (or resume) a run")
-    _add_settings_options(p_fit)
-    p_fit.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its checkpoint")
-
+def _add_eval_parser(sub: argparse._SubParsersAction) -> None:
+    """The ``eval`` command's options."""
     p_eval = sub.add_parser("eval", help="evaluate a model, a checkpoint and/or the baselines")
     p_eval.add_argument("--model", type=Path, help="model directory (model.onnx + model.json)")
     p_eval.add_argument("--checkpoint", type=Path, help="a checkpoint.pt (or its run directory)")
@@ -71,6 +65,17 @@ def build_parser() -> argparse.ArgumentParser:
     p_eval.add_argument("--out", type=Path, help="write the results as JSON here")
     _add_settings_options(p_eval, ("shards", "val_fraction", "eval_batch_size", "oracle_k", "device"))
     add_heldout_options(p_eval)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m services.train", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p_fit = sub.add_parser("fit", help="train (or resume) a run")
+    _add_settings_options(p_fit)
+    p_fit.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its checkpoint")
+
+    _add_eval_parser(sub)
 
     p_exp = sub.add_parser("export", help="export a checkpoint to model.onnx + model.json")
     p_exp.add_argument("--checkpoint", type=Path, required=True, help="a checkpoint.pt (or its run directory)")

@@ -36,7 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.modelcard import CARD_NAME, INPUT_NAME, ONNX_NAME, OUTPUT_NAMES, load_model_card
+from services.common.onnx_model import load_model_card
+from shared.modelcard import CARD_NAME, INPUT_NAME, ONNX_NAME, OUTPUT_NAMES
 from shared.shards import sha256_file, write_json_atomic
 
 #: The operators that are quantized (the image network's compute: its convolutions).
@@ -56,7 +57,7 @@ def calibration_crops(lsp: str | os.PathLike, count: int = 200, seed: int = 0,
     few visible joints are skipped). ``include_ids`` / ``exclude_ids``: the
     photos to draw from, e.g. every one but the held-out validation photos.
     """
-    from services.train.evaluate import crop_pool_entries
+    from shared.crops import crop_pool_entries
     from shared.errors import InvalidInputError
     from shared.sources import load_pool
 
@@ -194,7 +195,7 @@ def answer_agreement(reference_dir: str | os.PathLike, model_dir: str | os.PathL
     the top-1 3D joint distance in mm (same), the share of crops whose top-1
     class is the same, and the largest top-1 score difference.
     """
-    from services.train.evaluate import OnnxPredictor
+    from services.train.predictors import OnnxPredictor
 
     answers = []
     for folder in (reference_dir, model_dir):

@@ -9,7 +9,7 @@ from pathlib import Path
 import httpx
 
 from scripts.processes import free_port, http_server
-from tests.fixtures.infer.make_model import example_crop
+from scripts.fixture_model import example_crop
 from tests.services.infer.support import encode
 from tests.support import REPO
 

@@ -13,7 +13,7 @@ from services.train.__main__ import main
 from services.train.export import export_model
 from services.train.fit import fit
 from services.train.quantize import answer_agreement, calibration_crops, optimize_model, quantize_model
-from shared.modelcard import load_model_card
+from services.common.onnx_model import load_model_card
 from tests.services.train.conftest import toy_settings
 from tests.support import REPO
 
