@@ -206,7 +206,8 @@ def training_mean_pose(model_dir: Path | None, checkpoint: Path | None, baseline
         mean = load_checkpoint(source)["mean_pose"]
         return np.asarray(mean["pose_3d"], np.float64), np.asarray(mean["pose_2d"], np.float64)
     if baseline_shards:
-        from services.train.data import read_labels, resolve_shards
+        from services.train.data import resolve_shards
+        from services.train.labels import read_labels
 
         labels = read_labels(resolve_shards(baseline_shards), "train", val_fraction)
         if not len(labels.ids):

@@ -110,7 +110,7 @@ def test_redis_restart_under_live_workers_gives_no_false_abandonment(own_redis, 
         wait_for(lambda: len(conn.smembers("rq:workers")) == 2, 60, "two workers to register")
         restart_redis(url, procs)  # an empty Redis: the workers' records are gone, the workers are not
         time.sleep(2)  # the workers reconnect
-        spec = fixture_spec(num_poses=6, views_per_pose=10, shard_size=60)  # one chunk of several seconds
+        spec = fixture_spec(num_poses=6, views_per_pose=50, shard_size=300)  # one chunk of several seconds
         job_id = jobs.submit_job(conn, settings, SynthesisSpec(**spec))
         status = wait_for(lambda: (s := jobs.get_status(conn, job_id)).state.is_terminal and s, 120,
                           "the job to end", interval_s=0.2)

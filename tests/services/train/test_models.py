@@ -294,7 +294,7 @@ def test_the_flip_pass_batched_with_the_plain_one_answers_as_two_passes(head, zo
     torch.manual_seed(2)
     extra = {"context_blocks": 1, "refine_blocks": 1} if head == "hybrid" else {}
     net = models.build_model("compact", head, 6, **extra).eval()
-    graph = models.ExportGraph(net, torch.randn(6, 14, 3) * 300, torch.rand(6, 14, 2) * 220, top_k=4,
+    graph = ExportGraph(net, torch.randn(6, 14, 3) * 300, torch.rand(6, 14, 2) * 220, top_k=4,
                                flip=True, zoom=zoom).eval()
     x = torch.rand(3, 3, 220, 220) * 255
     with torch.no_grad():
