@@ -28,12 +28,18 @@ class ModelInfo(BaseModel):
 class Hypothesis(BaseModel):
     rank: int = Field(ge=1, description="1 for the best hypothesis.")
     class_id: int = Field(description="The pose class (-1 for a regression head).")
-    score: float = Field(ge=0.0, le=1.0, description="Softmax probability of the class.")
-    pose_3d: list[Point3] = Field(min_length=NUM_JOINTS, max_length=NUM_JOINTS,
-                                  description="14 joints (x, y, z) in mm, camera frame, torso-centred.")
-    pose_2d: list[Point2] = Field(min_length=NUM_JOINTS, max_length=NUM_JOINTS,
-                                  description="14 joints (u, v) in px of the uploaded image, in its display "
-                                              "frame: a JPEG's EXIF Orientation applied, as browsers show it.")
+    score: float = Field(ge=0.0, le=1.0, description=(
+        "The hypothesis's share of the k: a softmax over the hypotheses. A lifted model (card `lifting`) ranks by "
+        "the class probability and the lifting network's expected error (card `answer.scores`); otherwise it is "
+        "the class's softmax probability."))
+    pose_3d: list[Point3] = Field(min_length=NUM_JOINTS, max_length=NUM_JOINTS, description=(
+        "14 joints (x, y, z) in mm, camera frame, torso-centred. A lifted model lifts the image's 2D pose to 3D "
+        "under this hypothesis's pose class (its camera-oriented mean pose), so the k hypotheses differ where "
+        "the 2D leaves the 3D open; otherwise the class mean moved onto the 2D pose (card `answer.pose_3d`)."))
+    pose_2d: list[Point2] = Field(min_length=NUM_JOINTS, max_length=NUM_JOINTS, description=(
+        "14 joints (u, v) in px of the uploaded image, in its display frame: a JPEG's EXIF Orientation applied, "
+        "as browsers show it. A lifted model answers each hypothesis's own weak-perspective projection of its "
+        "pose_3d, fitted to the image's 2D pose; the top-1 answers that 2D pose itself (card `answer.pose_2d`)."))
 
 
 class Units(BaseModel):
