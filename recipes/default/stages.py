@@ -103,14 +103,13 @@ def export(recipe: Recipe, checkpoint: Path, out: Path, model_id: str, metrics: 
     fine-tuning; ``lifting`` (the card's ``lifting`` and the lifter's ``path``): the graph lifts its 2D to
     3D with that lifter, as the shipped model does. Returns the card."""
     print(f"export: {checkpoint} to {out}", flush=True)
+    figures = read_metrics(metrics) if metrics else None
+    flip, zoom = bool(recipe.cfg.get("flip_test")), recipe.cfg.get("test_zoom", 1.0)
     if lifting is not None:
-        return export_lifted(checkpoint, lifting["path"], out, lifting["alpha"], bool(recipe.cfg.get("flip_test")),
-                             recipe.cfg.get("test_zoom", 1.0), model_id, weights, lifting["keep_top1_2d"],
-                             metrics=read_metrics(metrics) if metrics else None)
-    return export_model(checkpoint, out, metrics=read_metrics(metrics) if metrics else None,
-                        model_id=model_id + ("" if refine else "-class-means"), refine=refine,
-                        flip=bool(recipe.cfg.get("flip_test")), weights=weights,
-                        zoom=recipe.cfg.get("test_zoom", 1.0))
+        return export_lifted(checkpoint, lifting["path"], out, lifting["alpha"], flip, zoom, model_id, weights,
+                             lifting["keep_top1_2d"], metrics=figures)
+    return export_model(checkpoint, out, metrics=figures, model_id=model_id + ("" if refine else "-class-means"),
+                        refine=refine, flip=flip, weights=weights, zoom=zoom)
 
 
 def eval_real(recipe: Recipe, model: Path, out: Path, baseline: bool = False,

@@ -17,11 +17,15 @@ from recipes.default import recipe
 from recipes.default.context import CONFIG, REPO, load_recipe, repo_commit
 from recipes.default.extend import EXTEND_COMMAND, evaluates_last_checkpoint, extend_base
 from recipes.default.pipeline import REPRODUCE, RUNS, short_budget
-from recipes.default.stages import STOPPED_EXIT, fit_run
+from recipes.default.stages import STOPPED_EXIT, fit_run, set_reproduce
 from services.train import fit as fit_module
 from services.train.config import Settings
 from services.train.fit import load_checkpoint
 from services.common.onnx_model import load_model_card
+from services.train.lifted_graph import LIFTER_NAME, export_lifted
+from services.train.lifting import LiftNet
+from services.train.lifting_train import save_lifter
+from shared.modelcard import WEIGHTS_NAME
 from tests.services.synth.heldout_support import SEQUENCES, write_h36m_subject
 
 SAMPLE = REPO / "data" / "sample"
@@ -115,6 +119,24 @@ def test_extend_trains_the_shipped_model_further_and_records_the_step(made, tmp_
     step = f"{EXTEND_COMMAND} --reseed 2  # from version {card['version']}, at commit {repo_commit()}"
     assert new["training"]["reproduce"] == [*card["training"]["reproduce"], step]
     assert str(root) not in json.dumps(new)
+
+
+@pytest.mark.slow
+def test_reexport_keeps_the_shipped_lifting_network(made, tmp_path, monkeypatch):
+    root, config, shipped = made
+    model_dir = tmp_path / "default"
+    shutil.copytree(shipped, model_dir)
+    monkeypatch.setenv("RECIPE_ROOT", str(root))
+    cfg, card = json.loads(config.read_text()), load_model_card(model_dir)
+    torch.manual_seed(0)
+    save_lifter(LiftNet(32, 1), model_dir / LIFTER_NAME, {"note": "test"})
+    lifted = export_lifted(model_dir / WEIGHTS_NAME, model_dir / LIFTER_NAME, model_dir, 4.0,
+                           bool(cfg.get("flip_test")), cfg.get("test_zoom", 1.0), card["id"], weights=True,
+                           metrics=card["metrics"])
+    set_reproduce(model_dir, card["training"]["reproduce"])
+    assert run_recipe("reexport", root, config, model_dir) == 0
+    new = load_model_card(model_dir)
+    assert new["lifting"] == lifted["lifting"] and new["answer"] == lifted["answer"]  # still lifted, same lifter
 
 
 @pytest.mark.slow
