@@ -45,6 +45,8 @@ cv2's convention of pixel centres at integer coordinates.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import cv2
 import numpy as np
 
@@ -137,8 +139,14 @@ def _png_size(data: bytes) -> tuple[int, int]:
     return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
 
 
-def _jpeg_frame(data: bytes) -> tuple[int, int, int]:
-    """(width, height, offset of the SOF marker) of JPEG data."""
+def jpeg_segments(data: bytes) -> Iterator[tuple[int, int, int]]:
+    """(marker, offset of its 0xFF byte, length field) of each segment of JPEG data up to its scan.
+
+    The walk ends with the start-of-scan or end-of-image marker (yielded with
+    length 0) or where the data runs out. Raises ImageDecodeError (reason
+    "undecodable") where a marker is expected and absent, or a segment's
+    length is under 2.
+    """
     i, n = 2, len(data)
     while i + 1 < n:
         if data[i] != 0xFF:
@@ -151,14 +159,24 @@ def _jpeg_frame(data: bytes) -> tuple[int, int, int]:
             i += 2
             continue
         if marker in (_JPEG_EOI, _JPEG_SOS):
-            raise ImageDecodeError("JPEG has no frame header before its scan", reason="undecodable")
+            yield marker, i, 0
+            return
         if i + 4 > n:
-            break
+            return
         length = int.from_bytes(data[i + 2:i + 4], "big")
         if length < 2:
             raise ImageDecodeError(f"JPEG segment at byte {i} has length {length}", reason="undecodable")
+        yield marker, i, length
+        i += 2 + length
+
+
+def _jpeg_frame(data: bytes) -> tuple[int, int, int]:
+    """(width, height, offset of the SOF marker) of JPEG data."""
+    for marker, i, _ in jpeg_segments(data):
+        if marker in (_JPEG_EOI, _JPEG_SOS):
+            raise ImageDecodeError("JPEG has no frame header before its scan", reason="undecodable")
         if marker in _JPEG_SOF:
-            if i + 9 > n:
+            if i + 9 > len(data):
                 break
             height = int.from_bytes(data[i + 5:i + 7], "big")
             width = int.from_bytes(data[i + 7:i + 9], "big")
@@ -166,8 +184,7 @@ def _jpeg_frame(data: bytes) -> tuple[int, int, int]:
                 raise ImageDecodeError("JPEG height defined later by DNL is not supported",
                                        reason="undecodable")
             return width, height, i
-        i += 2 + length
-    raise ImageDecodeError(f"JPEG ends after {n} bytes, before its frame header", reason="truncated")
+    raise ImageDecodeError(f"JPEG ends after {len(data)} bytes, before its frame header", reason="truncated")
 
 
 #: cv2 flags decoding a JPEG at 1/r of its size in each axis (libjpeg's DCT scaling): r -> flag.

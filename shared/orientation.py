@@ -25,28 +25,22 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from shared.errors import ImageDecodeError
+from shared.imaging import jpeg_segments
+
 ORIENTATION_TAG = 0x0112
-_SOS, _EOI = 0xDA, 0xD9
-_STANDALONE = {0x01, *range(0xD0, 0xD8)}
+#: The APP1 marker, the EXIF block's segment.
+_APP1 = 0xE1
 
 
 def jpeg_orientation(data: bytes) -> int:
     """The EXIF Orientation (1..8) of JPEG data, 1 when absent or malformed. Reads only the header."""
-    i, n = 2, len(data)
-    while i + 4 <= n and data[i] == 0xFF:
-        marker = data[i + 1]
-        if marker == 0xFF:
-            i += 1
-            continue
-        if marker in _STANDALONE:
-            i += 2
-            continue
-        if marker in (_SOS, _EOI):
-            break
-        length = int.from_bytes(data[i + 2:i + 4], "big")
-        if marker == 0xE1 and data[i + 4:i + 10] == b"Exif\0\0":
-            return _tiff_orientation(data[i + 10:i + 2 + length])
-        i += 2 + length
+    try:
+        for marker, i, length in jpeg_segments(data):
+            if marker == _APP1 and data[i + 4:i + 10] == b"Exif\0\0":
+                return _tiff_orientation(data[i + 10:i + 2 + length])
+    except ImageDecodeError:
+        pass
     return 1
 
 

@@ -13,7 +13,7 @@ from shared.camera import apply_affine
 from shared.errors import ImageDecodeError
 from shared.imaging import (
     check_image_type, crop_points_to_image, decode_image, letterbox_affine, letterbox_image,
-    read_image_size, sniff_image_format,
+    jpeg_segments, read_image_size, sniff_image_format,
 )
 
 LIMIT = 10_000_000
@@ -247,3 +247,14 @@ def test_crop_points_to_image_round_trip_batch() -> None:
     affine = letterbox_affine(333, 123, 1.3)
     points = np.random.default_rng(1).uniform(-50, 400, (5, 14, 2))
     np.testing.assert_allclose(crop_points_to_image(apply_affine(points, affine), affine), points, atol=1e-9)
+
+
+def test_jpeg_segments_walks_the_header_by_hand():
+    # SOI, APP0 (length 4), a fill byte, RST0 (no length), SOF0 (length 8), SOS: the scan ends the walk.
+    data = (b"\xff\xd8" + b"\xff\xe0\x00\x04ab" + b"\xff" + b"\xff\xd0" + b"\xff\xc0\x00\x08" + bytes(6)
+            + b"\xff\xda\x00\x0c")
+    assert list(jpeg_segments(data)) == [(0xE0, 2, 4), (0xC0, 11, 8), (0xDA, 21, 0)]
+    with pytest.raises(ImageDecodeError, match="marker expected at byte 2"):
+        list(jpeg_segments(b"\xff\xd8\x00\x00"))
+    with pytest.raises(ImageDecodeError, match="has length 1"):
+        list(jpeg_segments(b"\xff\xd8\xff\xe0\x00\x01"))
