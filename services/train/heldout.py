@@ -28,12 +28,18 @@ from pathlib import Path
 
 import numpy as np
 
+from services.common.cli import source_arg
+from services.train.checkpoint import load_checkpoint
+from services.train.data import resolve_shards
+from services.train.labels import read_labels
+from services.train.predictors import OnnxPredictor, TorchPredictor
 from shared.camera import DISTANCE_RANGE_MM, view_pose
 from shared.errors import DataSourceError, InvalidInputError
 from shared.metrics import mean_visible_error, pa_mpjpe, pose_2d_error
 from shared.mocap import build_library, source_prefix
+from shared.modelcard import WEIGHTS_NAME
 from shared.pose3d import ALIGNMENTS, paired_comparison, per_sample_errors, summarise_hypotheses
-from shared.shards import decode_jpeg, iter_shard, list_shards
+from shared.shards import decode_jpeg, iter_shard, list_shards, write_json_atomic
 from shared.skeleton import NUM_JOINTS
 from shared.sources import base_id
 
@@ -196,8 +202,6 @@ def training_mean_pose(model_dir: Path | None, checkpoint: Path | None, baseline
                        val_fraction: float) -> tuple[np.ndarray, np.ndarray] | None:
     """(pose_3d (14, 3) mm, pose_2d (14, 2) px): the training shards' mean pose, from the checkpoint, else
     the model folder's weights.pt, else the train split of ``baseline_shards``; None when none is given."""
-    from shared.modelcard import WEIGHTS_NAME
-    from services.train.checkpoint import load_checkpoint
 
     source = checkpoint
     if source is None and model_dir is not None and (Path(model_dir) / WEIGHTS_NAME).is_file():
@@ -206,9 +210,6 @@ def training_mean_pose(model_dir: Path | None, checkpoint: Path | None, baseline
         mean = load_checkpoint(source)["mean_pose"]
         return np.asarray(mean["pose_3d"], np.float64), np.asarray(mean["pose_2d"], np.float64)
     if baseline_shards:
-        from services.train.data import resolve_shards
-        from services.train.labels import read_labels
-
         labels = read_labels(resolve_shards(baseline_shards), "train", val_fraction)
         if not len(labels.ids):
             raise DataSourceError(str(baseline_shards[0]), "no training sample for the mean-pose baseline")
@@ -227,8 +228,6 @@ def run_heldout_eval(folder: Path, model_dir: Path | None = None, checkpoint: Pa
     ``score_answers`` report plus "table" and "shard"; writes it to ``out``
     as JSON when given.
     """
-    from shared.shards import write_json_atomic
-    from services.train.predictors import OnnxPredictor, TorchPredictor
 
     truth = read_heldout_labels(folder)
     n = len(truth.mocap_ids)
@@ -314,7 +313,6 @@ def _segments_table(results: dict, name_w: int) -> list[str]:
 
 def add_heldout_options(parser) -> None:
     """The ``eval`` options of the held-out-subject 3D evaluation."""
-    from services.common.cli import source_arg
 
     parser.add_argument("--heldout-3d", type=Path, metavar="DIR",
                         help="a held-out-subject shard folder (services.synth.heldout): the 3D evaluation")

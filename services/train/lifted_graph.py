@@ -38,9 +38,13 @@ import torch
 from torch import nn
 
 from services.common.onnx_model import load_model_card
+from services.train.card import build_card
+from services.train.checkpoint import graph_from_checkpoint, load_checkpoint, save_atomic, weights_only
+from services.train.export import check_parity, export_onnx
+from services.train.lifting import LiftNet, fit_projection, lift
+from services.train.lifting_train import load_lifter
 from shared.modelcard import CARD_NAME, MAX_TOP_K, ONNX_NAME, WEIGHTS_NAME
 from shared.shards import sha256_file, write_json_atomic
-from services.train.lifting import LiftNet, fit_projection, lift
 
 LIFTER_NAME = "lifter.pt"
 
@@ -96,10 +100,6 @@ def export_lifted(checkpoint: Path, lifter_path: Path, out_dir: Path, alpha: flo
                   model_id: str | None = None, weights: bool = False, keep_top1_2d: bool = True,
                   metrics: dict | None = None) -> dict:
     """Export the lifted graph of a hybrid checkpoint and a lifter into ``out_dir``; returns the card."""
-    from services.train.card import build_card
-    from services.train.export import check_parity, export_onnx
-    from services.train.checkpoint import graph_from_checkpoint, load_checkpoint, save_atomic, weights_only
-    from services.train.lifting_train import load_lifter
 
     ckpt = load_checkpoint(checkpoint)
     base, _ = graph_from_checkpoint(ckpt, MAX_TOP_K, True, flip, zoom)

@@ -28,12 +28,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from services.common.cli import source_arg
+from services.train.checkpoint import classes_from_checkpoint, load_checkpoint
+from services.train.lifting import LiftNet, lift
+from services.train.lifting_train import load_lifter, load_material
 from shared.camera import place_on_image, view_pose, weak_perspective_fit
 from shared.metrics import pa_mpjpe
 from shared.mocap import build_library
 from shared.skeleton import BONES, JOINTS, NUM_JOINTS
-from services.common.cli import source_arg
-from services.train.lifting import LiftNet, lift
 
 ALL_JOINTS = tuple(range(NUM_JOINTS))
 RANKS = 5
@@ -138,8 +140,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from services.train.checkpoint import classes_from_checkpoint, load_checkpoint
-    from services.train.lifting_train import load_lifter, load_material
 
     args = build_parser().parse_args(argv)
     torch.set_num_threads(1)

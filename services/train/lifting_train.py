@@ -35,11 +35,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from shared.camera import sample_views, view_pose
-from shared.mocap import build_library
 from services.common.cli import source_arg
+from services.train.checkpoint import classes_from_checkpoint, load_checkpoint
 from services.train.lifting import (MM, LiftNet, bone_lengths, normalise_2d, normalise_anchor, pelvis,
                                     procrustes_error)
+from shared.camera import sample_views, view_pose
+from shared.mocap import build_library
 
 
 def class_fit_costs(poses_2d: np.ndarray, means_2d: np.ndarray) -> np.ndarray:
@@ -177,7 +178,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from services.train.checkpoint import classes_from_checkpoint, load_checkpoint
 
     args = build_parser().parse_args(argv)
     torch.set_num_threads(1)

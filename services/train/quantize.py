@@ -37,8 +37,12 @@ from pathlib import Path
 import numpy as np
 
 from services.common.onnx_model import load_model_card
+from services.train.predictors import OnnxPredictor
+from shared.crops import crop_pool_entries
+from shared.errors import InvalidInputError
 from shared.modelcard import CARD_NAME, INPUT_NAME, ONNX_NAME, OUTPUT_NAMES
 from shared.shards import sha256_file, write_json_atomic
+from shared.sources import load_pool, read_id_list
 
 #: The operators that are quantized (the image network's compute: its convolutions).
 QUANTIZED_OPS = ("Conv",)
@@ -57,9 +61,6 @@ def calibration_crops(lsp: str | os.PathLike, count: int = 200, seed: int = 0,
     few visible joints are skipped). ``include_ids`` / ``exclude_ids``: the
     photos to draw from, e.g. every one but the held-out validation photos.
     """
-    from shared.crops import crop_pool_entries
-    from shared.errors import InvalidInputError
-    from shared.sources import load_pool
 
     pool = load_pool([("lsp", Path(lsp))], mirror=False, exclude_ids=exclude_ids)
     chosen = [i for i, pid in enumerate(pool.ids) if include_ids is None or pid in include_ids]
@@ -195,7 +196,6 @@ def answer_agreement(reference_dir: str | os.PathLike, model_dir: str | os.PathL
     the top-1 3D joint distance in mm (same), the share of crops whose top-1
     class is the same, and the largest top-1 score difference.
     """
-    from services.train.predictors import OnnxPredictor
 
     answers = []
     for folder in (reference_dir, model_dir):
@@ -237,7 +237,6 @@ def add_parsers(sub) -> None:
 
 def run_command(name: str, args: dict) -> dict:
     """Run ``quantize`` or ``optimize`` with the parsed options; returns what the CLI prints."""
-    from shared.sources import read_id_list
 
     if name == "optimize":
         card = optimize_model(args["model"], args["out"])
