@@ -74,6 +74,16 @@ def made(tmp_path_factory):
     return root, config, model_dir
 
 
+@pytest.fixture
+def shipped_copy(made, tmp_path, monkeypatch):
+    """(root, config, a copy of the model ``all`` shipped) for a step that ships again, the root named."""
+    root, config, shipped = made
+    model_dir = tmp_path / "default"
+    shutil.copytree(shipped, model_dir)
+    monkeypatch.setenv("RECIPE_ROOT", str(root))
+    return root, config, model_dir
+
+
 @pytest.mark.slow
 def test_all_makes_and_ships_the_model_from_an_outside_root(made):
     root, _, model_dir = made
@@ -97,11 +107,8 @@ def test_all_makes_and_ships_the_model_from_an_outside_root(made):
 
 
 @pytest.mark.slow
-def test_extend_trains_the_shipped_model_further_and_records_the_step(made, tmp_path, monkeypatch):
-    root, config, shipped = made
-    model_dir = tmp_path / "default"
-    shutil.copytree(shipped, model_dir)
-    monkeypatch.setenv("RECIPE_ROOT", str(root))
+def test_extend_trains_the_shipped_model_further_and_records_the_step(shipped_copy):
+    root, config, model_dir = shipped_copy
     card = load_model_card(model_dir)
     assert run_recipe("extend", root, config, model_dir, "--reseed", "2") == 0
     base = extend_base(root, card["version"], reseed=2)
@@ -122,11 +129,8 @@ def test_extend_trains_the_shipped_model_further_and_records_the_step(made, tmp_
 
 
 @pytest.mark.slow
-def test_reexport_keeps_the_shipped_lifting_network(made, tmp_path, monkeypatch):
-    root, config, shipped = made
-    model_dir = tmp_path / "default"
-    shutil.copytree(shipped, model_dir)
-    monkeypatch.setenv("RECIPE_ROOT", str(root))
+def test_reexport_keeps_the_shipped_lifting_network(shipped_copy):
+    root, config, model_dir = shipped_copy
     cfg, card = json.loads(config.read_text()), load_model_card(model_dir)
     torch.manual_seed(0)
     save_lifter(LiftNet(32, 1), model_dir / LIFTER_NAME, {"note": "test"})

@@ -75,7 +75,7 @@ def test_render_estimate_layout(model, k: int, shape: tuple) -> None:
 def test_session_options_hold_the_settings() -> None:
     import onnxruntime as ort
 
-    from services.infer.model import session_options
+    from services.common.onnx_model import session_options
 
     options = session_options(intra_op_threads=3, inter_op_threads=2, execution_mode="parallel")
     assert (options.intra_op_num_threads, options.inter_op_num_threads) == (3, 2)
