@@ -35,6 +35,7 @@ from services.train.lifting_train import load_lifter, load_material
 from shared.camera import place_on_image, view_pose, weak_perspective_fit
 from shared.metrics import pa_mpjpe
 from shared.mocap import build_library
+from shared.pose3d import paired_comparison, pelvis_centred
 from shared.skeleton import BONES, JOINTS, NUM_JOINTS
 
 ALL_JOINTS = tuple(range(NUM_JOINTS))
@@ -43,8 +44,7 @@ RANKS = 5
 
 def pelvis_mpjpe(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """(..., 14, 3) mm each -> (...) mm: the mean joint error after centring both on the mean of the hips."""
-    centre = lambda p: p - p[..., [2, 3], :].mean(axis=-2, keepdims=True)  # noqa: E731
-    return np.linalg.norm(centre(pred) - centre(gt), axis=-1).mean(axis=-1)
+    return np.linalg.norm(pelvis_centred(pred) - pelvis_centred(gt), axis=-1).mean(axis=-1)
 
 
 def hypothesis_errors(poses: np.ndarray, gt: np.ndarray) -> dict[str, np.ndarray]:
@@ -69,9 +69,8 @@ def bone_medians(poses: np.ndarray) -> dict[str, float]:
 def paired(model: np.ndarray, baseline: np.ndarray) -> dict[str, float]:
     """Per-sample errors (N,) of a model and a baseline -> mean difference (model - baseline), its standard
     error and the share of samples where the model's error is lower."""
-    d = np.asarray(model, np.float64) - np.asarray(baseline, np.float64)
-    return {"mean_diff": float(d.mean()), "se": float(d.std(ddof=1) / np.sqrt(len(d))),
-            "won": float((d < 0).mean())}
+    c = paired_comparison(model, baseline)
+    return {"mean_diff": c["mean_difference"], "se": c["standard_error"], "won": c["share_won"]}
 
 
 def upright_pose(mocap: list[tuple[str, Path]]) -> np.ndarray:
