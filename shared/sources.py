@@ -315,6 +315,24 @@ def read_id_list(path: str | os.PathLike) -> set[str]:
     return set(ids)
 
 
+def load_pool_of(sources: Sequence[tuple[str, Path]], include_ids: set[str], mirror: bool = True) -> Pool:
+    """The 2D pool of the entries of ``sources`` whose base id is in ``include_ids`` (and their mirrors).
+
+    The other entries are excluded before any image is decoded (``load_pool``'s
+    ``exclude_ids``). Raises InvalidInputError when none of the ids is in the
+    sources, or when the pool would hold any other entry.
+    """
+    others: set[str] = set()
+    for fmt, path in sources:
+        others.update(i for i in read_annotations(fmt, path).ids if i not in include_ids)
+    pool = load_pool(list(sources), mirror=mirror, exclude_ids=others)
+    stray = {base_id(i) for i in pool.ids} - include_ids
+    if stray:
+        raise InvalidInputError(f"{len(stray)} pool entries are not among the included ids, e.g. "
+                                f"{sorted(stray)[:3]}", count=len(stray))
+    return pool
+
+
 def check_excluded(pool: Pool, exclude_ids: set[str] | None) -> None:
     """Prove that none of ``exclude_ids`` (e.g. held-out validation photos) is in the pool.
 

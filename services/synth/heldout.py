@@ -29,7 +29,7 @@ from shared.matching import build_index
 from shared.mocap import build_library
 from shared.shards import claim_output, code_version, shard_name, write_manifest
 from services.common.cli import source_arg
-from shared.sources import Pool, base_id, load_pool, read_annotations, read_id_list
+from shared.sources import base_id, load_pool_of, read_id_list
 from services.synth.local import run_workers, write_sheets
 
 log = logging.getLogger("services.synth.heldout")
@@ -38,24 +38,6 @@ log = logging.getLogger("services.synth.heldout")
 NUM_POSES = 800
 SEED = 9
 SHARD_SIZE = 200
-
-
-def pool_of_ids(sources: Sequence[tuple[str, Path]], include_ids: set[str], mirror: bool = True) -> Pool:
-    """The 2D pool of the entries of ``sources`` whose base id is in ``include_ids`` (and their mirrors).
-
-    The other entries are excluded before any image is decoded (``load_pool``'s
-    ``exclude_ids``). Raises InvalidInputError when none of the ids is in the
-    sources, or when the pool would hold any other entry.
-    """
-    others: set[str] = set()
-    for fmt, path in sources:
-        others.update(i for i in read_annotations(fmt, path).ids if i not in include_ids)
-    pool = load_pool(list(sources), mirror=mirror, exclude_ids=others)
-    stray = {base_id(i) for i in pool.ids} - include_ids
-    if stray:
-        raise InvalidInputError(f"{len(stray)} pool entries are not among the included ids, e.g. "
-                                f"{sorted(stray)[:3]}", count=len(stray))
-    return pool
 
 
 def job_spec(args: argparse.Namespace) -> dict:
@@ -82,7 +64,7 @@ def build_heldout_shard(args: argparse.Namespace) -> dict:
     if args.num_poses > len(library):
         raise InvalidInputError(f"the subject has {len(library)} distinct poses; asked for {args.num_poses}",
                                 available=len(library))
-    pool = pool_of_ids(args.images, include)
+    pool = load_pool_of(args.images, include)
     index = build_index(pool)
     log.info("library: %d poses; pool: %d entries of %d included ids", len(library), len(index.pool), len(include))
     total = args.num_poses

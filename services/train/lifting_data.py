@@ -43,7 +43,7 @@ from shared.camera import sample_views, view_pose
 from shared.matching import build_index
 from shared.mocap import build_library
 from shared.shards import decode_jpeg, iter_shard, list_shards
-from shared.sources import check_excluded, load_pool, read_id_list
+from shared.sources import load_pool, load_pool_of, read_id_list
 from shared.synthesis import sample_key, synthesize
 from services.common.cli import source_arg
 from services.train.labels import in_split
@@ -99,11 +99,9 @@ def photo_ids(images: list[tuple[str, Path]], exclude: set[str] | None) -> list[
 
 
 def subset_index(images: list[tuple[str, Path]], photos: list[str], keep: np.ndarray):
-    """The synthesis index of the photos ``photos[keep]`` (mirrored, as synthesis uses them)."""
-    exclude = set(photos) - {photos[int(i)] for i in keep}
-    pool = load_pool(images, mirror=True, exclude_ids=exclude)
-    check_excluded(pool, exclude)
-    return build_index(pool)
+    """The synthesis index of the photos ``photos[keep]`` and of no other photo of the sources (mirrored,
+    as synthesis uses them)."""
+    return build_index(load_pool_of(images, {photos[int(i)] for i in keep}))
 
 
 def collect(model_dir: Path, mocap: list[tuple[str, Path]], images: list[tuple[str, Path]],

@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from services.synth.heldout import main, pool_of_ids
+from services.synth.heldout import main
+from shared.sources import load_pool_of
 from shared.camera import Camera, project_points
 from shared.shards import decode_jpeg, iter_shard, list_shards, sha256_file
 from shared.sources import base_id
@@ -40,7 +41,7 @@ def test_the_same_command_gives_the_same_shards(tiny, tmp_path):
 
 
 def test_the_pool_holds_the_included_photos_and_nothing_else():
-    pool = pool_of_ids([("lsp", LSP_FIXTURE)], {"lsp/im00002", "lsp/im00005"})
+    pool = load_pool_of([("lsp", LSP_FIXTURE)], {"lsp/im00002", "lsp/im00005"})
     assert {base_id(i) for i in pool.ids} <= {"lsp/im00002", "lsp/im00005"} and len(pool.ids) > 0
     assert pool.stats["lsp/excluded"] == 6
 

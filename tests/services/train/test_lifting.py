@@ -7,6 +7,7 @@ from services.train.export import check_parity, export_onnx
 from services.train.lifted_graph import LiftedGraph
 from services.train.lifting import (LiftNet, bone_lengths, fit_projection, lift, normalise_2d, normalise_anchor,
                                     procrustes_error)
+from services.train.lifting_data import photo_ids, subset_index
 from services.train.lifting_eval import paired, pelvis_mpjpe, summarise
 from services.train.lifting_train import Batches, class_fit_costs, load_lifter, loss_terms, save_lifter, train
 from services.train.graph import ExportGraph
@@ -14,6 +15,8 @@ from services.train.models import build_model
 from shared.camera import weak_perspective_fit
 from shared.modelcard import INPUT_NAME, OUTPUT_NAMES
 from shared.skeleton import TORSO_JOINTS
+from shared.sources import base_id
+from tests.services.synth.heldout_support import LSP_FIXTURE
 
 
 def _pose(seed=0, n=None):
@@ -171,3 +174,11 @@ def test_lifted_graph_onnx_parity(tmp_path):
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     outs = session.run(list(OUTPUT_NAMES), {INPUT_NAME: np.zeros((3, 3, 220, 220), np.float32)})
     assert [o.shape for o in outs] == [(3, 7), (3, 7), (3, 7, 14, 3), (3, 7, 14, 2)]
+
+
+def test_the_material_pool_holds_the_chosen_photos_and_no_other():
+    # Photos left out of ``photos`` (the held-out ones) must stay out too, not only the unchosen ones.
+    images = [("lsp", LSP_FIXTURE)]
+    photos = photo_ids(images, {"lsp/im00001"})
+    index = subset_index(images, photos, np.array([0, 2]))
+    assert {base_id(i) for i in index.pool.ids} == {photos[0], photos[2]}
