@@ -25,8 +25,10 @@ The type rule (``check_image_type``), given the declared type of the upload
 Decompression bombs: the dimensions are read from the PNG IHDR chunk or the
 JPEG SOF segment and checked against the pixel limit before any pixel is
 decoded. Truncation: a JPEG must hold an EOI marker after its frame header
-(entropy-coded data cannot contain ``FF D9``), a PNG an IEND chunk, and
-both must decode.
+(entropy-coded data cannot contain ``FF D9``), and a sequential one must code
+every block of its frame (``shared.jpeg_scan``: a file cut short and given an
+EOI again decodes without error, on flat grey); a PNG must hold an IEND
+chunk; both must decode.
 
 EXIF orientation is not applied here: the pixel frame is the stored pixel
 grid, the one the header describes (training annotations index it). The
@@ -52,6 +54,7 @@ import numpy as np
 
 from shared.camera import CROP_SIZE, apply_affine, box_to_crop_affine, crop_to_box
 from shared.errors import ImageDecodeError
+from shared.jpeg_scan import scan_completeness
 
 REASONS = ("unsupported_type", "empty", "undecodable", "truncated", "too_small", "too_many_pixels")
 
@@ -218,6 +221,9 @@ def decode_image(data: bytes, declared_type: str | None = None, *, max_pixels: i
                                height=height, max_pixels=max_pixels)
     if image_format == "jpeg" and data.rfind(b"\xff\xd9", sof_offset) < 0:
         raise ImageDecodeError("JPEG is truncated (no end-of-image marker)", reason="truncated")
+    if image_format == "jpeg" and (blocks := scan_completeness(data)) is not None and blocks[0] < blocks[1]:
+        raise ImageDecodeError(f"JPEG is truncated: its data codes {blocks[0]} of the {blocks[1]} MCUs "
+                               "its header promises", reason="truncated")
     if image_format == "png" and data.rfind(b"IEND", 33) < 0:
         raise ImageDecodeError("PNG is truncated (no IEND chunk)", reason="truncated")
     reduce = reduce if image_format == "jpeg" else 1

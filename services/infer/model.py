@@ -22,6 +22,7 @@ from shared.camera import CROP_SIZE
 from shared.errors import InvalidInputError
 from services.infer.decoding import decode_upload
 from shared.imaging import crop_points_to_image, letterbox_image
+from shared.jpeg_scan import scan_completeness
 from shared.modelcard import INPUT_NAME, OUTPUT_NAMES
 from shared.render import draw_pose_3d, draw_skeleton, tile_images
 
@@ -64,8 +65,10 @@ def load_model(model_dir: str | os.PathLike, intra_op_threads: int = 0, inter_op
     card, session = open_session(model_dir, session_options(intra_op_threads, inter_op_threads, execution_mode,
                                                             allow_spinning))
     model = PoseModel(session, card)
-    # The first run allocates and plans; do it now rather than in the first request.
+    # The first run allocates and plans, and the JPEG check compiles; do both now rather than in the
+    # first request.
     model.predict(np.zeros((1, 3, CROP_SIZE, CROP_SIZE), np.float32))
+    scan_completeness(cv2.imencode(".jpg", np.zeros((16, 16, 3), np.uint8))[1].tobytes())
     return model
 
 

@@ -258,3 +258,11 @@ def test_jpeg_segments_walks_the_header_by_hand():
         list(jpeg_segments(b"\xff\xd8\x00\x00"))
     with pytest.raises(ImageDecodeError, match="has length 1"):
         list(jpeg_segments(b"\xff\xd8\xff\xe0\x00\x01"))
+
+
+def test_decode_image_refuses_a_cut_jpeg_given_its_end_marker_again_as_truncated() -> None:
+    data = encode(textured(120, 90), ".jpg")
+    with pytest.raises(ImageDecodeError) as excinfo:
+        decode_image(data[:len(data) // 2] + b"\xff\xd9", None, max_pixels=LIMIT)
+    assert reason_of(excinfo) == "truncated"
+    assert "MCUs" in str(excinfo.value)

@@ -65,6 +65,8 @@ CASES: dict[str, tuple[Callable[[httpx.Client], httpx.Response], int, str]] = {
         lambda c: c.post("/estimate", files=upload(b"this is not a jpeg", "image/jpeg")), 422, "undecodable"),
     "truncated JPEG": (
         lambda c: c.post("/estimate", files=upload(TRUNCATED_JPEG, "image/jpeg")), 422, "truncated"),
+    "truncated JPEG with its end marker appended again": (
+        lambda c: c.post("/estimate", files=upload(TRUNCATED_JPEG + b"\xff\xd9", "image/jpeg")), 422, "truncated"),
     "1x1 PNG": (
         lambda c: c.post("/estimate", files=upload(encode(uniform(1, 1, (9, 9, 9))))), 422, "too_small"),
     "zero-sized PNG header": (
