@@ -16,6 +16,9 @@ and the error it expects of that answer:
   returns it in mm, torso-centred, as the served graph answers), and the log of
   its expected PA-MPJPE in mm (``log_error``), which ranks the hypotheses.
 
+``retarget_bones`` sets the segment lengths of a 3D answer to given ones
+(the training MoCap's medians), each segment along its own direction.
+
 ``fit_projection`` is the weak-perspective projection of each 3D answer,
 fitted by least squares (one scale, one 2D offset) to the 2D pose it was lifted
 from: a hypothesis's ``pose_2d``. ``procrustes_error`` is the batched PA-MPJPE
@@ -28,6 +31,20 @@ import torch
 from torch import nn
 
 from shared.skeleton import BONES, JOINT_INDEX, NUM_JOINTS, TORSO_JOINTS
+
+#: The segments ``retarget_bones`` sets, in its order: (parent joint, child joint, segment of
+#: ``shared.pose3d.SEGMENTS``); each child hangs from a parent already placed.
+RETARGET_CHAIN: tuple[tuple[int, int, str], ...] = tuple(
+    (JOINT_INDEX[a], JOINT_INDEX[b], seg) for a, b, seg in (
+        ("r_hip", "r_knee", "thigh"), ("r_knee", "r_ankle", "shin"),
+        ("l_hip", "l_knee", "thigh"), ("l_knee", "l_ankle", "shin"),
+        ("r_hip", "r_shoulder", "flank"), ("l_hip", "l_shoulder", "flank"),
+        ("r_shoulder", "r_elbow", "upper_arm"), ("r_elbow", "r_wrist", "forearm"),
+        ("l_shoulder", "l_elbow", "upper_arm"), ("l_elbow", "l_wrist", "forearm"),
+    ))
+#: The segments whose lengths ``retarget_bones`` takes, in the order of its ``lengths``.
+RETARGET_SEGMENTS: tuple[str, ...] = ("hip_width", "thigh", "shin", "flank", "upper_arm", "forearm",
+                                      "neck_to_head")
 
 HIPS = (JOINT_INDEX["r_hip"], JOINT_INDEX["l_hip"])
 IN_2D = NUM_JOINTS * 2
@@ -102,6 +119,32 @@ def lift(net: LiftNet, pose_2d: torch.Tensor, anchors_3d: torch.Tensor) -> tuple
     pose = pose.reshape(b, t, NUM_JOINTS, 3) * MM
     pose = pose - pose[:, :, list(TORSO_JOINTS)].mean(dim=2, keepdim=True)
     return pose, log_error.reshape(b, t)
+
+
+def retarget_bones(poses: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """Each pose with its segment lengths set to ``lengths``, every segment along its own direction.
+
+    poses: (..., 14, 3) mm; lengths: (7,) mm, the ``RETARGET_SEGMENTS`` in order.
+    The hips move apart or together about the pelvis (their mean) along the
+    line through them; then each ``RETARGET_CHAIN`` child is put at its parent
+    plus its segment's length along the segment's direction in the input; the
+    neck moves with the midpoint of the shoulders, and the head top hangs
+    from the neck. The shoulder width follows from the rest. Returns
+    (..., 14, 3) mm, torso-centred.
+    """
+    length = dict(zip(RETARGET_SEGMENTS, lengths.unbind(-1)))
+    unit = lambda v: v / v.norm(dim=-1, keepdim=True).clamp_min(1e-6)  # noqa: E731
+    joints = list(poses.unbind(-2))
+    r, l_ = HIPS
+    centre, half = pelvis(poses)[..., 0, :], unit(poses[..., r, :] - poses[..., l_, :]) * length["hip_width"] / 2
+    joints[r], joints[l_] = centre + half, centre - half
+    for parent, child, segment in RETARGET_CHAIN:
+        joints[child] = joints[parent] + unit(poses[..., child, :] - poses[..., parent, :]) * length[segment]
+    rs, ls, neck, head = (JOINT_INDEX[n] for n in ("r_shoulder", "l_shoulder", "neck", "head_top"))
+    joints[neck] = poses[..., neck, :] + (joints[rs] + joints[ls] - poses[..., rs, :] - poses[..., ls, :]) / 2
+    joints[head] = joints[neck] + unit(poses[..., head, :] - poses[..., neck, :]) * length["neck_to_head"]
+    out = torch.stack(joints, dim=-2)
+    return out - out[..., list(TORSO_JOINTS), :].mean(dim=-2, keepdim=True)
 
 
 def fit_projection(poses_3d: torch.Tensor, pose_2d: torch.Tensor) -> torch.Tensor:

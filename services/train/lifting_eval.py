@@ -1,7 +1,7 @@
 """Score 3D hypotheses against 3D labels: a served model's own, a lifting network's, and fixed poses.
 
     python -m services.train.lifting_eval --material VAL.npz --classes WEIGHTS.pt --mocap h36m:DIR/S1.npz [...]
-        [--lifter LIFTER.pt] [--alpha A ...] [--tie-xy] [--json OUT.json] [--upright-cache FILE.npy]
+        [--lifter LIFTER.pt] [--alpha A ...] [--tie-xy] [--retarget] [--json OUT.json] [--upright-cache FILE.npy]
 
 Over the 14 joints: PA-MPJPE (similarity Procrustes) and the MPJPE after
 centring both poses on the pelvis, each for the top-1, the best of 5 and the
@@ -15,6 +15,8 @@ classifier's probability p of the anchor's class and the network's expected
 error e (alpha 0: the classifier's order). ``--tie-xy`` keeps only the depths
 of the lifted poses and puts their x, y on the 2D answer (each pose's own
 weak-perspective scale), so every hypothesis projects exactly onto the 2D branch.
+``--retarget`` sets the lifted poses' segment lengths to the medians of the
+``--mocap`` library (``lifting.retarget_bones``).
 """
 
 from __future__ import annotations
@@ -30,12 +32,12 @@ import torch
 
 from services.common.cli import source_arg
 from services.train.checkpoint import classes_from_checkpoint, load_checkpoint
-from services.train.lifting import LiftNet, lift
+from services.train.lifting import RETARGET_SEGMENTS, LiftNet, lift, retarget_bones
 from services.train.lifting_train import load_lifter, load_material
 from shared.camera import place_on_image, view_pose, weak_perspective_fit
 from shared.metrics import pa_mpjpe
 from shared.mocap import build_library
-from shared.pose3d import paired_comparison, pelvis_centred
+from shared.pose3d import median_segment_lengths, paired_comparison, pelvis_centred
 from shared.skeleton import BONES, JOINTS, NUM_JOINTS
 
 ALL_JOINTS = tuple(range(NUM_JOINTS))
@@ -79,10 +81,17 @@ def upright_pose(mocap: list[tuple[str, Path]]) -> np.ndarray:
     return view_pose(library.poses.astype(np.float64).mean(axis=0), 0.0, 0.0, 6000.0)[0]
 
 
+def library_segment_lengths(mocap: list[tuple[str, Path]]) -> np.ndarray:
+    """(7,) mm: the median length of each ``lifting.RETARGET_SEGMENTS`` segment over the MoCap library."""
+    medians = median_segment_lengths(build_library(mocap).poses.astype(np.float64))
+    return np.array([medians[name] for name in RETARGET_SEGMENTS])
+
+
 @torch.no_grad()
 def lifted_answers(net: LiftNet, material: dict, means_3d: np.ndarray, alpha: float = 0.0,
-                   tie_xy: bool = False, batch: int = 64) -> dict[str, np.ndarray]:
-    """The lifting network's T hypotheses for each material sample, ordered as the module docstring says.
+                   tie_xy: bool = False, batch: int = 64, lengths: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The lifting network's T hypotheses for each material sample, ordered as the module docstring says
+    (``lengths``: (7,) mm, the segment lengths they are retargeted to; None: as lifted).
 
     Returns {"poses_3d" (N, T, 14, 3) mm, "poses_2d" (N, T, 14, 2) px (each pose's fitted projection), "order"
     (N, T) the classifier's ranks in the new order}."""
@@ -91,6 +100,8 @@ def lifted_answers(net: LiftNet, material: dict, means_3d: np.ndarray, alpha: fl
         p2 = torch.from_numpy(material["net_2d"][s:s + batch].astype(np.float32))
         anchors = torch.from_numpy(means_3d[material["class_ids"][s:s + batch]].astype(np.float32))
         p3, le = lift(net, p2, anchors)
+        if lengths is not None:
+            p3 = retarget_bones(p3, torch.from_numpy(lengths.astype(np.float32)))
         poses.append(p3.numpy())
         log_err.append(le.numpy())
     poses_3d, log_err = np.concatenate(poses).astype(np.float64), np.concatenate(log_err)
@@ -134,6 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lifter", type=Path)
     p.add_argument("--alpha", type=float, nargs="+", default=[0.0])
     p.add_argument("--tie-xy", action="store_true")
+    p.add_argument("--retarget", action="store_true", help="segment lengths set to the --mocap library's medians")
     p.add_argument("--json", type=Path)
     return p
 
@@ -156,10 +168,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     results[0]["bone_ratio"] = limb_report(material["net_3d"], gt)
     if args.lifter is not None:
         net, _ = load_lifter(args.lifter)
+        lengths = library_segment_lengths(args.mocap) if args.retarget else None
         for alpha in args.alpha:
-            answers = lifted_answers(net, material, means_3d, alpha, args.tie_xy)
-            results.append(score(f"lifted alpha {alpha}{' tie-xy' if args.tie_xy else ''}", answers["poses_3d"],
-                                 material, fixed))
+            answers = lifted_answers(net, material, means_3d, alpha, args.tie_xy, lengths=lengths)
+            name = f"lifted alpha {alpha}{' tie-xy' if args.tie_xy else ''}{' retargeted' if args.retarget else ''}"
+            results.append(score(name, answers["poses_3d"], material, fixed))
             results[-1]["bone_ratio"] = limb_report(answers["poses_3d"], gt)
             results[-1]["paired_vs_model_pa"] = paired(
                 hypothesis_errors(answers["poses_3d"][:, :1], gt)["pa"][:, 0],

@@ -5,8 +5,8 @@ import torch
 
 from services.train.export import check_parity, export_onnx
 from services.train.lifted_graph import LiftedGraph
-from services.train.lifting import (LiftNet, bone_lengths, fit_projection, lift, normalise_2d, normalise_anchor,
-                                    procrustes_error)
+from services.train.lifting import (RETARGET_CHAIN, RETARGET_SEGMENTS, LiftNet, bone_lengths, fit_projection, lift,
+                                    normalise_2d, normalise_anchor, procrustes_error, retarget_bones)
 from services.train.lifting_data import photo_ids, subset_index
 from services.train.lifting_eval import paired, pelvis_mpjpe, summarise
 from services.train.lifting_train import Batches, class_fit_costs, load_lifter, loss_terms, save_lifter, train
@@ -14,7 +14,8 @@ from services.train.graph import ExportGraph
 from services.train.models import build_model
 from shared.camera import weak_perspective_fit
 from shared.modelcard import INPUT_NAME, OUTPUT_NAMES
-from shared.skeleton import TORSO_JOINTS
+from shared.pose3d import segment_lengths
+from shared.skeleton import JOINT_INDEX, TORSO_JOINTS
 from shared.sources import base_id
 from tests.services.synth.heldout_support import LSP_FIXTURE
 
@@ -97,6 +98,46 @@ def test_bone_lengths_by_hand():
     assert bone_lengths(p)[1].item() == pytest.approx(0.0)
 
 
+LENGTHS = torch.tensor([266.0, 443.0, 454.0, 426.0, 279.0, 252.0, 177.0])  # RETARGET_SEGMENTS, mm
+
+
+def test_retarget_bones_sets_every_segment_and_keeps_its_direction():
+    poses = _pose(4, 16)
+    out = retarget_bones(poses, LENGTHS)
+    got = segment_lengths(out.double().numpy())
+    for name, want in zip(RETARGET_SEGMENTS, LENGTHS.tolist()):
+        np.testing.assert_allclose(got[name], want, rtol=1e-4)
+    for parent, child, _ in RETARGET_CHAIN + ((JOINT_INDEX["l_hip"], JOINT_INDEX["r_hip"], ""),
+                                              (JOINT_INDEX["neck"], JOINT_INDEX["head_top"], "")):
+        before, after = poses[:, child] - poses[:, parent], out[:, child] - out[:, parent]
+        np.testing.assert_allclose(torch.cosine_similarity(before, after, dim=-1).numpy(), 1.0, atol=1e-5)
+    np.testing.assert_allclose(out[:, list(TORSO_JOINTS)].mean(dim=1).numpy(), 0.0, atol=1e-3)
+    np.testing.assert_allclose(retarget_bones(out, LENGTHS).numpy(), out.numpy(), atol=1e-3)  # idempotent
+
+
+def test_retarget_bones_by_hand():
+    # A standing figure facing the camera (y down, mm): hips 200 apart at y = 0, a thigh of 400 straight down.
+    j = JOINT_INDEX
+    p = torch.zeros(14, 3)
+    for side, x in (("r", -100.0), ("l", 100.0)):
+        p[j[f"{side}_hip"]] = torch.tensor([x, 0.0, 0.0])
+        p[j[f"{side}_knee"]] = torch.tensor([x, 400.0, 0.0])
+        p[j[f"{side}_ankle"]] = torch.tensor([x, 800.0, 0.0])
+        p[j[f"{side}_shoulder"]] = torch.tensor([x, -400.0, 0.0])
+        p[j[f"{side}_elbow"]] = torch.tensor([x, -100.0, 0.0])
+        p[j[f"{side}_wrist"]] = torch.tensor([x, 200.0, 0.0])
+    p[j["neck"]] = torch.tensor([0.0, -420.0, 0.0])
+    p[j["head_top"]] = torch.tensor([0.0, -620.0, 0.0])
+    out = retarget_bones(p, torch.tensor([300.0, 500.0, 450.0, 420.0, 280.0, 250.0, 180.0]))
+    # Hips 300 apart about x = 0; knees 500 and ankles 950 below them; shoulders 420 above; elbows and wrists
+    # 280 and 530 below the shoulders; the neck moves as the shoulders do (x 0, y -400 - 20); the head 180 up.
+    # Torso centre: the mean of hips (y 0) and shoulders (y -420): y -210, x 0.
+    want = {"r_hip": (-150, 0), "r_knee": (-150, 500), "r_ankle": (-150, 950), "r_shoulder": (-150, -420),
+            "r_elbow": (-150, -140), "r_wrist": (-150, 110), "neck": (0, -440), "head_top": (0, -620)}
+    for name, (x, y) in want.items():
+        np.testing.assert_allclose(out[j[name]].numpy(), [x, y + 210.0, 0.0], atol=1e-3, err_msg=name)
+
+
 def test_class_fit_costs_is_zero_for_a_scaled_shifted_class():
     means = _pose(9, 3)[..., :2].numpy()
     poses = 2.5 * means[[1]] + 40.0
@@ -137,7 +178,7 @@ def test_metrics_by_hand():
     assert p["se"] == pytest.approx(np.std([-1.0, 1.0, 0.0], ddof=1) / np.sqrt(3))
 
 
-def _lifted_graph(seed=0):
+def _lifted_graph(seed=0, segment_lengths=None):
     torch.manual_seed(seed)
     net = build_model("compact", "hybrid", 7).eval()
     base = ExportGraph(net, torch.randn(7, 14, 3) * 300, torch.rand(7, 14, 2) * 220, top_k=50, flip=True)
@@ -148,7 +189,7 @@ def _lifted_graph(seed=0):
             m.running_var.uniform_(0.5, 2.0)
     with torch.no_grad():  # offsets of a trained lifter's size (tens of mm), not an untrained one's metres
         lifter.pose.weight.mul_(0.05)
-    return LiftedGraph(base, lifter, alpha=1.0).eval()
+    return LiftedGraph(base, lifter, alpha=1.0, segment_lengths=segment_lengths).eval()
 
 
 def test_lifted_graph_answers_the_contract_and_ranks_by_its_scores():
@@ -166,8 +207,19 @@ def test_lifted_graph_answers_the_contract_and_ranks_by_its_scores():
                                atol=1e-3)
 
 
-def test_lifted_graph_onnx_parity(tmp_path):
-    graph = _lifted_graph(1)
+def test_a_retargeting_lifted_graph_answers_the_retargeted_lifted_poses():
+    plain, retargeting = _lifted_graph(2), _lifted_graph(2, LENGTHS)
+    x = torch.rand(2, 3, 220, 220) * 255
+    with torch.no_grad():
+        _, ids, poses, _ = plain(x)
+        _, ids_r, poses_r, _ = retargeting(x)
+    assert torch.equal(ids, ids_r)  # the ranking does not read the 3D poses
+    np.testing.assert_allclose(poses_r.numpy(), retarget_bones(poses, LENGTHS).numpy(), atol=1e-3)
+
+
+@pytest.mark.parametrize("segment_lengths", [None, LENGTHS])
+def test_lifted_graph_onnx_parity(tmp_path, segment_lengths):
+    graph = _lifted_graph(1, segment_lengths)
     path = tmp_path / "model.onnx"
     export_onnx(graph, path)
     assert check_parity(graph, path) <= 1e-4
