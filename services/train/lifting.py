@@ -16,7 +16,8 @@ and the error it expects of that answer:
   returns it in mm, torso-centred, as the served graph answers), and the log of
   its expected PA-MPJPE in mm (``log_error``), which ranks the hypotheses.
 
-``retarget_bones`` sets the segment lengths of a 3D answer to given ones
+``posterior_mean_top1`` replaces the top hypothesis by the score-weighted mean
+of all of them. ``retarget_bones`` sets the segment lengths of a 3D answer to given ones
 (the training MoCap's medians), each segment along its own direction.
 
 ``fit_projection`` is the weak-perspective projection of each 3D answer,
@@ -119,6 +120,18 @@ def lift(net: LiftNet, pose_2d: torch.Tensor, anchors_3d: torch.Tensor) -> tuple
     pose = pose.reshape(b, t, NUM_JOINTS, 3) * MM
     pose = pose - pose[:, :, list(TORSO_JOINTS)].mean(dim=2, keepdim=True)
     return pose, log_error.reshape(b, t)
+
+
+def posterior_mean_top1(poses: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+    """The hypotheses with the first replaced by their mean under the softmax of ``logits``.
+
+    poses: (B, T, 14, 3) mm in rank order; logits: (B, T) their ranking logits.
+    The mean of the T poses weighted by ``softmax(logits)`` is the answer of
+    least expected squared error, were the scores calibrated probabilities.
+    Returns (B, T, 14, 3) mm: the mean, then hypotheses 2..T unchanged.
+    """
+    mean = (torch.softmax(logits, dim=1)[..., None, None] * poses).sum(dim=1, keepdim=True)
+    return torch.cat([mean, poses[:, 1:]], dim=1)
 
 
 def retarget_bones(poses: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:

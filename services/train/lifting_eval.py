@@ -1,7 +1,8 @@
 """Score 3D hypotheses against 3D labels: a served model's own, a lifting network's, and fixed poses.
 
     python -m services.train.lifting_eval --material VAL.npz --classes WEIGHTS.pt --mocap h36m:DIR/S1.npz [...]
-        [--lifter LIFTER.pt] [--alpha A ...] [--tie-xy] [--retarget] [--json OUT.json] [--upright-cache FILE.npy]
+        [--lifter LIFTER.pt] [--alpha A ...] [--tie-xy] [--retarget] [--mean-top1] [--json OUT.json]
+        [--upright-cache FILE.npy]
 
 Over the 14 joints: PA-MPJPE (similarity Procrustes) and the MPJPE after
 centring both poses on the pelvis, each for the top-1, the best of 5 and the
@@ -15,8 +16,9 @@ classifier's probability p of the anchor's class and the network's expected
 error e (alpha 0: the classifier's order). ``--tie-xy`` keeps only the depths
 of the lifted poses and puts their x, y on the 2D answer (each pose's own
 weak-perspective scale), so every hypothesis projects exactly onto the 2D branch.
-``--retarget`` sets the lifted poses' segment lengths to the medians of the
-``--mocap`` library (``lifting.retarget_bones``).
+``--mean-top1`` answers the score-weighted mean of the hypotheses as the top-1
+(``lifting.posterior_mean_top1``); ``--retarget`` then sets the lifted poses'
+segment lengths to the medians of the ``--mocap`` library (``lifting.retarget_bones``).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ import torch
 
 from services.common.cli import source_arg
 from services.train.checkpoint import classes_from_checkpoint, load_checkpoint
-from services.train.lifting import RETARGET_SEGMENTS, LiftNet, lift, retarget_bones
+from services.train.lifting import RETARGET_SEGMENTS, LiftNet, lift, posterior_mean_top1, retarget_bones
 from services.train.lifting_train import load_lifter, load_material
 from shared.camera import place_on_image, view_pose, weak_perspective_fit
 from shared.metrics import pa_mpjpe
@@ -89,9 +91,11 @@ def library_segment_lengths(mocap: list[tuple[str, Path]]) -> np.ndarray:
 
 @torch.no_grad()
 def lifted_answers(net: LiftNet, material: dict, means_3d: np.ndarray, alpha: float = 0.0,
-                   tie_xy: bool = False, batch: int = 64, lengths: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """The lifting network's T hypotheses for each material sample, ordered as the module docstring says
-    (``lengths``: (7,) mm, the segment lengths they are retargeted to; None: as lifted).
+                   tie_xy: bool = False, batch: int = 64, lengths: np.ndarray | None = None,
+                   mean_top1: bool = False) -> dict[str, np.ndarray]:
+    """The lifting network's T hypotheses for each material sample, ordered as the module docstring says;
+    with ``mean_top1``, the first is their score-weighted mean (``lifting.posterior_mean_top1``); with
+    ``lengths`` ((7,) mm), all are then retargeted to those segment lengths (``lifting.retarget_bones``).
 
     Returns {"poses_3d" (N, T, 14, 3) mm, "poses_2d" (N, T, 14, 2) px (each pose's fitted projection), "order"
     (N, T) the classifier's ranks in the new order}."""
@@ -100,19 +104,23 @@ def lifted_answers(net: LiftNet, material: dict, means_3d: np.ndarray, alpha: fl
         p2 = torch.from_numpy(material["net_2d"][s:s + batch].astype(np.float32))
         anchors = torch.from_numpy(means_3d[material["class_ids"][s:s + batch]].astype(np.float32))
         p3, le = lift(net, p2, anchors)
-        if lengths is not None:
-            p3 = retarget_bones(p3, torch.from_numpy(lengths.astype(np.float32)))
         poses.append(p3.numpy())
         log_err.append(le.numpy())
     poses_3d, log_err = np.concatenate(poses).astype(np.float64), np.concatenate(log_err)
+    logits = np.log(np.maximum(material["scores"], 1e-12)) - alpha * log_err
+    order = np.argsort(-logits, axis=1, kind="stable")
+    take = lambda a: np.take_along_axis(a, order.reshape(order.shape + (1,) * (a.ndim - 2)), axis=1)  # noqa: E731
+    poses_3d, logits = take(poses_3d), take(logits)
+    if mean_top1:
+        poses_3d = posterior_mean_top1(torch.from_numpy(poses_3d), torch.from_numpy(logits)).numpy()
+    if lengths is not None:
+        poses_3d = retarget_bones(torch.from_numpy(poses_3d), torch.from_numpy(lengths)).numpy()
     net_2d = np.broadcast_to(material["net_2d"][:, None].astype(np.float64), poses_3d.shape[:-1] + (2,))
     scale, offset = weak_perspective_fit(poses_3d, net_2d)
     if tie_xy:
         poses_3d = place_on_image(poses_3d, net_2d, scale, offset)
-    order = np.argsort(-(np.log(np.maximum(material["scores"], 1e-12)) - alpha * log_err), axis=1, kind="stable")
-    take = lambda a: np.take_along_axis(a, order.reshape(order.shape + (1,) * (a.ndim - 2)), axis=1)  # noqa: E731
     poses_2d = scale[..., None, None] * poses_3d[..., :2] + offset[..., None, :]
-    return {"poses_3d": take(poses_3d), "poses_2d": take(poses_2d), "order": order}
+    return {"poses_3d": poses_3d, "poses_2d": poses_2d, "order": order}
 
 
 def score(name: str, poses: np.ndarray, material: dict, fixed: np.ndarray) -> dict:
@@ -146,6 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--alpha", type=float, nargs="+", default=[0.0])
     p.add_argument("--tie-xy", action="store_true")
     p.add_argument("--retarget", action="store_true", help="segment lengths set to the --mocap library's medians")
+    p.add_argument("--mean-top1", action="store_true", help="the top-1 is the score-weighted mean of all")
     p.add_argument("--json", type=Path)
     return p
 
@@ -170,8 +179,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         net, _ = load_lifter(args.lifter)
         lengths = library_segment_lengths(args.mocap) if args.retarget else None
         for alpha in args.alpha:
-            answers = lifted_answers(net, material, means_3d, alpha, args.tie_xy, lengths=lengths)
-            name = f"lifted alpha {alpha}{' tie-xy' if args.tie_xy else ''}{' retargeted' if args.retarget else ''}"
+            answers = lifted_answers(net, material, means_3d, alpha, args.tie_xy, lengths=lengths,
+                                     mean_top1=args.mean_top1)
+            name = (f"lifted alpha {alpha}{' tie-xy' if args.tie_xy else ''}"
+                    f"{' mean-top1' if args.mean_top1 else ''}{' retargeted' if args.retarget else ''}")
             results.append(score(name, answers["poses_3d"], material, fixed))
             results[-1]["bone_ratio"] = limb_report(answers["poses_3d"], gt)
             results[-1]["paired_vs_model_pa"] = paired(

@@ -6,7 +6,8 @@ import torch
 from services.train.export import check_parity, export_onnx
 from services.train.lifted_graph import LiftedGraph
 from services.train.lifting import (RETARGET_CHAIN, RETARGET_SEGMENTS, LiftNet, bone_lengths, fit_projection, lift,
-                                    normalise_2d, normalise_anchor, procrustes_error, retarget_bones)
+                                    normalise_2d, normalise_anchor, posterior_mean_top1, procrustes_error,
+                                    retarget_bones)
 from services.train.lifting_data import photo_ids, subset_index
 from services.train.lifting_eval import paired, pelvis_mpjpe, summarise
 from services.train.lifting_train import Batches, class_fit_costs, load_lifter, loss_terms, save_lifter, train
@@ -178,7 +179,14 @@ def test_metrics_by_hand():
     assert p["se"] == pytest.approx(np.std([-1.0, 1.0, 0.0], ddof=1) / np.sqrt(3))
 
 
-def _lifted_graph(seed=0, segment_lengths=None):
+def test_posterior_mean_top1_by_hand():
+    poses = torch.stack([torch.full((14, 3), 4.0), torch.zeros(14, 3), torch.full((14, 3), -8.0)])[None]
+    out = posterior_mean_top1(poses, torch.log(torch.tensor([[3.0, 1.0, 0.0]]).clamp_min(1e-30)))
+    np.testing.assert_allclose(out[0, 0].numpy(), 3.0, atol=1e-5)  # 0.75 * 4 + 0.25 * 0 + 0 * -8
+    assert torch.equal(out[:, 1:], poses[:, 1:])
+
+
+def _lifted_graph(seed=0, segment_lengths=None, mean_top1=False):
     torch.manual_seed(seed)
     net = build_model("compact", "hybrid", 7).eval()
     base = ExportGraph(net, torch.randn(7, 14, 3) * 300, torch.rand(7, 14, 2) * 220, top_k=50, flip=True)
@@ -189,7 +197,7 @@ def _lifted_graph(seed=0, segment_lengths=None):
             m.running_var.uniform_(0.5, 2.0)
     with torch.no_grad():  # offsets of a trained lifter's size (tens of mm), not an untrained one's metres
         lifter.pose.weight.mul_(0.05)
-    return LiftedGraph(base, lifter, alpha=1.0, segment_lengths=segment_lengths).eval()
+    return LiftedGraph(base, lifter, alpha=1.0, segment_lengths=segment_lengths, mean_top1=mean_top1).eval()
 
 
 def test_lifted_graph_answers_the_contract_and_ranks_by_its_scores():
@@ -215,6 +223,18 @@ def test_a_retargeting_lifted_graph_answers_the_retargeted_lifted_poses():
         _, ids_r, poses_r, _ = retargeting(x)
     assert torch.equal(ids, ids_r)  # the ranking does not read the 3D poses
     np.testing.assert_allclose(poses_r.numpy(), retarget_bones(poses, LENGTHS).numpy(), atol=1e-3)
+
+
+def test_a_mean_top1_lifted_graph_answers_the_scores_mean_first():
+    plain, averaging = _lifted_graph(3), _lifted_graph(3, mean_top1=True)
+    x = torch.rand(2, 3, 220, 220) * 255
+    with torch.no_grad():
+        scores, _, poses, _ = plain(x)
+        scores_m, _, poses_m, _ = averaging(x)
+    assert torch.equal(scores, scores_m)
+    np.testing.assert_allclose(poses_m[:, 0].numpy(), (scores[..., None, None] * poses).sum(dim=1).numpy(),
+                               atol=1e-3)
+    np.testing.assert_allclose(poses_m[:, 1:].numpy(), poses[:, 1:].numpy(), atol=1e-5)
 
 
 @pytest.mark.parametrize("segment_lengths", [None, LENGTHS])
