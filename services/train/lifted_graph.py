@@ -100,8 +100,8 @@ def lifted_card(card: dict, lifter_path: Path, alpha: float, keep_top1_2d: bool,
         "pose_3d": ("the 2D branch's pose lifted to 3D by a network conditioned on each top-k class's "
                     "camera-oriented mean 3D pose (mm, camera frame, torso-centred)"
                     + ("; the top-1 is the mean of all the hypotheses weighted by their scores" if mean_top1 else "")
-                    + ("; its segment lengths set to the training MoCap's medians, each segment along its "
-                       "lifted direction" if segment_lengths is not None else "")),
+                    + ("; then every hypothesis's segment lengths set to the training MoCap's medians, each "
+                       "segment along its lifted direction" if segment_lengths is not None else "")),
         "pose_2d": ("each hypothesis's weak-perspective projection of its pose_3d, scale and offset fitted "
                     "by least squares to the 2D branch's pose" + ("; the top-1 answers the 2D branch itself"
                                                                   if keep_top1_2d else "")),
