@@ -35,7 +35,9 @@ class Hypothesis(BaseModel):
     pose_3d: list[Point3] = Field(min_length=NUM_JOINTS, max_length=NUM_JOINTS, description=(
         "14 joints (x, y, z) in mm, camera frame, torso-centred. A lifted model lifts the image's 2D pose to 3D "
         "under this hypothesis's pose class (its camera-oriented mean pose), so the k hypotheses differ where "
-        "the 2D leaves the 3D open; otherwise the class mean moved onto the 2D pose (card `answer.pose_3d`)."))
+        "the 2D leaves the 3D open; the default's top-1 is the score-weighted mean of all of them, and its "
+        "segment lengths are the training MoCap's. Otherwise the class mean moved onto the 2D pose (card "
+        "`answer.pose_3d`)."))
     pose_2d: list[Point2] = Field(min_length=NUM_JOINTS, max_length=NUM_JOINTS, description=(
         "14 joints (u, v) in px of the uploaded image, in its display frame: a JPEG's EXIF Orientation applied, "
         "as browsers show it. A lifted model answers each hypothesis's own weak-perspective projection of its "

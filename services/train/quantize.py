@@ -133,7 +133,8 @@ def quantize_graph(src: str | os.PathLike, dst: str | os.PathLike, crops: np.nda
                         nodes_to_exclude=excluded, calibrate_method=calibrate, extra_options=extra)
     os.replace(out, dst)
     settings = {"format": "QDQ", "weights": "int8, per output channel", "activations": "uint8, per tensor",
-                "operators": list(ops), "kept_float": list(keep_float), "calibration_method": method,
+                "operators": list(ops), "kept_float": [k.lstrip("/") for k in keep_float],  # node name prefixes
+                "calibration_method": method,
                 "reduce_range": reduce_range, "calibration_crops": int(len(crops))}
     if method == "percentile":
         settings["percentile"] = percentile
