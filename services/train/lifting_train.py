@@ -1,6 +1,6 @@
 """Train the class-conditioned lifting network (``services.train.lifting``) on a model's real 2D errors.
 
-    python -m services.train.lifting_train --material TRAIN.npz --classes WEIGHTS.pt
+    python -m services.train.lifting_train --material TRAIN.npz [MORE.npz ...] --classes WEIGHTS.pt
         --mocap h36m:DIR/S1.npz [...] --out LIFTER.pt [--val VAL.npz] [--steps N] [--seed S]
 
 Each batch is half **real** and half **augmented**:
@@ -156,9 +156,18 @@ def load_material(path: str | os.PathLike) -> dict[str, np.ndarray]:
         return {k: data[k] for k in data.files}
 
 
+def load_materials(paths: Sequence[str | os.PathLike]) -> dict[str, np.ndarray]:
+    """The samples of several material files, one after another; they must come from one model version."""
+    parts = [load_material(p) for p in paths]
+    versions = {str(m["model_version"]) for m in parts}
+    if len(versions) != 1:
+        raise SystemExit(f"error: the material files come from several model versions: {sorted(versions)}")
+    return {k: parts[0][k] if k == "model_version" else np.concatenate([m[k] for m in parts]) for k in parts[0]}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m services.train.lifting_train", description=__doc__.split("\n")[0])
-    p.add_argument("--material", type=Path, required=True)
+    p.add_argument("--material", type=Path, nargs="+", required=True)
     p.add_argument("--classes", type=Path, required=True, help="a model's weights.pt (its pose classes)")
     p.add_argument("--mocap", nargs="+", type=source_arg, required=True)
     p.add_argument("--out", type=Path, required=True)
@@ -182,7 +191,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     torch.set_num_threads(1)
     classes = classes_from_checkpoint(load_checkpoint(args.classes))
-    material = load_material(args.material)
+    material = load_materials(args.material)
     if args.augmented_cache is not None and args.augmented_cache.exists():
         cached = load_material(args.augmented_cache)
         aug_3d, aug_2d = cached["pose_3d"], cached["pose_2d"]

@@ -10,7 +10,8 @@ from services.train.lifting import (RETARGET_CHAIN, RETARGET_SEGMENTS, LiftNet, 
                                     retarget_bones)
 from services.train.lifting_data import photo_ids, subset_index
 from services.train.lifting_eval import paired, pelvis_mpjpe, summarise
-from services.train.lifting_train import Batches, class_fit_costs, load_lifter, loss_terms, save_lifter, train
+from services.train.lifting_train import (Batches, class_fit_costs, load_lifter, load_materials, loss_terms,
+                                          save_lifter, train)
 from services.train.graph import ExportGraph
 from services.train.models import build_model
 from shared.camera import weak_perspective_fit
@@ -254,3 +255,13 @@ def test_the_material_pool_holds_the_chosen_photos_and_no_other():
     photos = photo_ids(images, {"lsp/im00001"})
     index = subset_index(images, photos, np.array([0, 2]))
     assert {base_id(i) for i in index.pool.ids} == {photos[0], photos[2]}
+
+
+def test_material_files_are_read_one_after_another_from_one_model_version(tmp_path):
+    for name, n, version in (("a", 2, "v1"), ("b", 3, "v1"), ("c", 1, "v2")):
+        np.savez(tmp_path / f"{name}.npz", pose_2d=np.full((n, 14, 2), n, np.float32), model_version=np.array(version))
+    both = load_materials([tmp_path / "a.npz", tmp_path / "b.npz"])
+    assert both["pose_2d"].shape == (5, 14, 2) and both["pose_2d"][:2].max() == 2 and both["pose_2d"][2:].min() == 3
+    assert str(both["model_version"]) == "v1"
+    with pytest.raises(SystemExit, match="several model versions"):
+        load_materials([tmp_path / "a.npz", tmp_path / "c.npz"])
