@@ -23,6 +23,7 @@ from services.train.evaluate import run_eval
 from services.train.evaluation import read_metrics
 from services.train.export import export_model
 from services.train.lifted_graph import LIFTER_NAME, export_lifted
+from services.train.lifting import RETARGET_SEGMENTS
 from services.train.fit import fit
 from services.train.lift import lift
 
@@ -106,8 +107,10 @@ def export(recipe: Recipe, checkpoint: Path, out: Path, model_id: str, metrics: 
     figures = read_metrics(metrics) if metrics else None
     flip, zoom = bool(recipe.cfg.get("flip_test")), recipe.cfg.get("test_zoom", 1.0)
     if lifting is not None:
+        lengths = lifting.get("segment_lengths_mm")
         return export_lifted(checkpoint, lifting["path"], out, lifting["alpha"], flip, zoom, model_id, weights,
-                             lifting["keep_top1_2d"], metrics=figures)
+                             lifting["keep_top1_2d"], metrics=figures, mean_top1=lifting.get("mean_top1", False),
+                             segment_lengths=None if lengths is None else [lengths[n] for n in RETARGET_SEGMENTS])
     return export_model(checkpoint, out, metrics=figures, model_id=model_id + ("" if refine else "-class-means"),
                         refine=refine, flip=flip, weights=weights, zoom=zoom)
 

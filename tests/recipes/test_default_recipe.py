@@ -136,11 +136,14 @@ def test_reexport_keeps_the_shipped_lifting_network(shipped_copy):
     save_lifter(LiftNet(32, 1), model_dir / LIFTER_NAME, {"note": "test"})
     lifted = export_lifted(model_dir / WEIGHTS_NAME, model_dir / LIFTER_NAME, model_dir, 4.0,
                            bool(cfg.get("flip_test")), cfg.get("test_zoom", 1.0), card["id"], weights=True,
-                           metrics=card["metrics"])
+                           metrics=card["metrics"], segment_lengths=[266.0, 443.0, 454.0, 426.0, 279.0, 252.0, 177.0],
+                           mean_top1=True)
     set_reproduce(model_dir, card["training"]["reproduce"])
     assert run_recipe("reexport", root, config, model_dir) == 0
     new = load_model_card(model_dir)
-    assert new["lifting"] == lifted["lifting"] and new["answer"] == lifted["answer"]  # still lifted, same lifter
+    # Still lifted, with the same lifter, mean top-1 and segment lengths.
+    assert new["lifting"] == lifted["lifting"] and new["answer"] == lifted["answer"]
+    assert new["lifting"]["mean_top1"] and new["lifting"]["segment_lengths_mm"]["hip_width"] == 266.0
 
 
 @pytest.mark.slow
