@@ -157,12 +157,21 @@ def load_material(path: str | os.PathLike) -> dict[str, np.ndarray]:
 
 
 def load_materials(paths: Sequence[str | os.PathLike]) -> dict[str, np.ndarray]:
-    """The samples of several material files, one after another; they must come from one model version."""
+    """The samples of several material files, one after another; they must come from one model version.
+
+    A file's scalars (its model version, the hash of its photo list) are kept as they are when the
+    files agree, else as the (files,) array of each file's."""
     parts = [load_material(p) for p in paths]
     versions = {str(m["model_version"]) for m in parts}
     if len(versions) != 1:
         raise SystemExit(f"error: the material files come from several model versions: {sorted(versions)}")
-    return {k: parts[0][k] if k == "model_version" else np.concatenate([m[k] for m in parts]) for k in parts[0]}
+
+    def joined(key: str) -> np.ndarray:
+        values = [m[key] for m in parts]
+        if values[0].ndim:
+            return np.concatenate(values)
+        return values[0] if len({v.item() for v in values}) == 1 else np.stack(values)
+    return {k: joined(k) for k in parts[0]}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -259,9 +259,10 @@ def test_the_material_pool_holds_the_chosen_photos_and_no_other():
 
 def test_material_files_are_read_one_after_another_from_one_model_version(tmp_path):
     for name, n, version in (("a", 2, "v1"), ("b", 3, "v1"), ("c", 1, "v2")):
-        np.savez(tmp_path / f"{name}.npz", pose_2d=np.full((n, 14, 2), n, np.float32), model_version=np.array(version))
+        np.savez(tmp_path / f"{name}.npz", pose_2d=np.full((n, 14, 2), n, np.float32), model_version=np.array(version),
+                 photos_sha256=np.array(name))
     both = load_materials([tmp_path / "a.npz", tmp_path / "b.npz"])
     assert both["pose_2d"].shape == (5, 14, 2) and both["pose_2d"][:2].max() == 2 and both["pose_2d"][2:].min() == 3
-    assert str(both["model_version"]) == "v1"
+    assert str(both["model_version"]) == "v1" and both["photos_sha256"].tolist() == ["a", "b"]
     with pytest.raises(SystemExit, match="several model versions"):
         load_materials([tmp_path / "a.npz", tmp_path / "c.npz"])
