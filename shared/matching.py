@@ -30,13 +30,13 @@ Occlusion (footnote 1 and the choices the paper leaves open):
 
 Costs are in px of the query's frame (the 220x220 box for synthesis).
 
-The exact search computes D_j for every candidate in float32 with a compiled
-kernel, in a canonical frame precomputed once per pool (``build_index``): with
-``c(x)_k = (x_k - x_j) / (x_i - x_j)`` (so c_j = 0 and c_i = 1),
-``d_E(p_k, q'_k) = |p_i - p_j| * |c(q)_k - c(p)_k|``; the weights of q are
-similarity-invariant, so they are precomputed too. The candidates whose float32
-cost lies within a proven rounding bound of the float32 minimum are then
-re-scored with ``joint_costs``, the float64 reference that
+The exact search works in a canonical frame precomputed once per pool
+(``build_index``): with ``c(x)_k = (x_k - x_j) / (x_i - x_j)`` (so c_j = 0 and
+c_i = 1), ``d_E(p_k, q'_k) = |p_i - p_j| * |c(q)_k - c(p)_k|``; the weights of
+q are similarity-invariant, so they are precomputed too. A compiled screen
+(``screening``) bounds every candidate's cost from a fixed-point copy of that
+frame and keeps those whose lower bound does not exceed the least upper bound;
+only they are costed with ``joint_costs``, the float64 reference that
 ``search_brute_force`` also uses, and the lowest cost wins (ties: lowest pool
 index). The result is therefore exactly the brute-force argmin of Eq. 3.
 """
@@ -45,10 +45,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
 from shared.errors import EmptyPoolError, InvalidInputError, ShapeError
+from shared.screening import ScreenTable, build_table, screen
 from shared.skeleton import JOINTS, NEIGHBOURS, NUM_JOINTS
 from shared.sources import Pool
 
@@ -60,10 +60,6 @@ MIN_DISTANCE_PX = 1e-3
 #: (12.4% of joints vs 12.1%; 20.6% at 15 px, 6.4% at 40 px), and their visible
 #: joints land a median 10 px from the query's.
 OCCLUSION_PENALTY_PX = 25.0
-#: Safety factor on the float32 rounding bound used to pick the finalists that
-#: are re-scored in float64 (see ``_screen_tolerance``).
-_TOLERANCE_FACTOR = 64.0
-_EPS32 = float(np.finfo(np.float32).eps)
 
 #: The 26 directed (j, i) pairs of connected joints, i.e. every alignment the
 #: search can need.
@@ -75,16 +71,12 @@ class PairTable:
     """Precomputed features of the pool for one alignment pair (j, i).
 
     candidates: (C,) int64 pool indices with q_j, q_i visible and apart.
-    canon_x, canon_y: (14, C) float32 canonical coordinates c(q)_k (module
-        doc); 0 for occluded joints.
-    weights: (14, C) float32 w_k^j(q); 0 for k = j, and -1 (a marker) for
-        occluded k.
+    screen: their canonical coordinates c(q)_k (module doc) and weights
+        w_k^j(q), quantised for ``screening.screen``.
     """
 
     candidates: np.ndarray
-    canon_x: np.ndarray
-    canon_y: np.ndarray
-    weights: np.ndarray
+    screen: ScreenTable
 
 
 @dataclass(frozen=True)
@@ -239,8 +231,8 @@ def _is_candidate(zq: np.ndarray, visible: np.ndarray, j: int, i: int) -> np.nda
 def build_index(pool: Pool) -> PoolIndex:
     """Precompute the pool features of every alignment pair (see PairTable).
 
-    pool: N entries (N, 14, 2) px. Memory: at most 12 * 14 * 26 * N bytes
-    (350 MB at N = 80k; less with occlusions). Raises EmptyPoolError for an
+    pool: N entries (N, 14, 2) px. Memory: at most 5 * 14 * 26 * N bytes
+    (146 MB at N = 80k; less with occlusions). Raises EmptyPoolError for an
     empty pool and InvalidInputError for a visible joint that is not finite.
     """
     poses, visible = _check_pool(pool)
@@ -252,48 +244,9 @@ def build_index(pool: Pool) -> PoolIndex:
             cand = np.flatnonzero(_is_candidate(zq, visible, j, i))
             z = zq[cand]
             canon = (z - z[:, j:j + 1]) / (z[:, i:i + 1] - z[:, j:j + 1])
-            canon = np.where(visible[cand], canon, 0.0)
-            pairs[j, i] = PairTable(
-                candidates=cand.astype(np.int64),
-                canon_x=np.ascontiguousarray(canon.real.T, np.float32),
-                canon_y=np.ascontiguousarray(canon.imag.T, np.float32),
-                weights=np.ascontiguousarray(np.where(visible[cand], weights[cand], -1.0).T, np.float32),
-            )
+            pairs[j, i] = PairTable(candidates=cand.astype(np.int64),
+                                    screen=build_table(canon, weights[cand], visible[cand]))
     return PoolIndex(pool=pool, pairs=pairs)
-
-
-@numba.njit(cache=True, nogil=True)
-def _screen_costs(canon_x, canon_y, weights, px, py, wp, penalty, out):  # pragma: no cover - compiled
-    """Float32 D_j / |p_i - p_j| for every candidate of one pair (C,) -> out.
-
-    One pass per joint k over the candidates, with a select rather than a
-    branch so that LLVM vectorises it; occluded joints (weight -1) add
-    wp_k * penalty.
-    """
-    num_joints, count = canon_x.shape
-    out[:] = 0.0
-    for k in range(num_joints):
-        w = wp[k]
-        if w == 0.0:
-            continue
-        occluded_term = w * penalty
-        for n in range(count):
-            dx = canon_x[k, n] - px[k]
-            dy = canon_y[k, n] - py[k]
-            wq = weights[k, n]
-            out[n] += (w + wq) * np.sqrt(dx * dx + dy * dy) if wq >= 0.0 else occluded_term
-
-
-def _screen_tolerance(canon_p: np.ndarray, best: float, penalty: float) -> float:
-    """A bound on |float32 screening cost - exact cost| for near-minimal candidates.
-
-    Each term's float32 error is a few ulps of (|c(p)_k| + |c(q)_k| + d_k)
-    times its weight (<= 2 in total), and |c(q)_k| <= |c(p)_k| + d_k; summing
-    14 terms adds 14 ulps of the total. The bound below covers that with the
-    factor _TOLERANCE_FACTOR to spare, in canonical units.
-    """
-    magnitude = 4.0 * float(np.max(np.abs(canon_p))) + 4.0 * best + penalty
-    return _TOLERANCE_FACTOR * _EPS32 * magnitude
 
 
 def search(index: PoolIndex, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -310,9 +263,8 @@ def search(index: PoolIndex, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
     pool_poses = index.pool.poses
     zp, neighbours, weights_p = _query_features(p)
     canon_all = (zp[None, :] - zp[:, None]) / (zp[neighbours] - zp)[:, None]  # [j, k] = c(p)_k for joint j
-    screen_x, screen_y = canon_all.real.astype(np.float32), canon_all.imag.astype(np.float32)
-    screen_w = weights_p.astype(np.float32)
-    # Term i is 0 up to rounding (c(q)_i = c(p)_i = 1): leave it out of the screen.
+    # Term i is 0 (c(q)_i = c(p)_i = 1): leave it out of the screen.
+    screen_w = weights_p.copy()
     screen_w[np.arange(NUM_JOINTS), neighbours] = 0.0
     matches = np.empty(NUM_JOINTS, np.int64)
     transforms = np.empty((NUM_JOINTS, 2, 3))
@@ -323,12 +275,8 @@ def search(index: PoolIndex, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
         if len(table.candidates) == 0:
             raise EmptyPoolError(f"no pool entry shows both {JOINTS[j]} and {JOINTS[i]}", joint=JOINTS[j])
         penalty = OCCLUSION_PENALTY_PX / abs(zp[i] - zp[j])
-        screened = np.empty(len(table.candidates), np.float32)
-        _screen_costs(table.canon_x, table.canon_y, table.weights,
-                      screen_x[j], screen_y[j], screen_w[j], np.float32(penalty), screened)
-        best = float(screened.min())
-        finalists.append(table.candidates[np.flatnonzero(
-            screened <= best + _screen_tolerance(canon_all[j], best, penalty))])  # ascending pool indices
+        kept = screen(table.screen, canon_all[j], screen_w[j], penalty)
+        finalists.append(table.candidates[kept])  # ascending pool indices
     joints = np.repeat(np.arange(NUM_JOINTS), [len(f) for f in finalists])
     entries = np.concatenate(finalists)
     exact = _joint_costs_rows(zp, np.asarray(neighbours), weights_p, pool_poses[entries],
