@@ -71,6 +71,31 @@ def window_support(mask: np.ndarray, margin: int) -> tuple[int, int, int, int] |
             min(int(cols[-1]) + margin + 1, w), min(int(rows[-1]) + margin + 1, h))
 
 
+def window_supports(index: np.ndarray, num_labels: int, margin: int) -> list[tuple[int, int, int, int] | None]:
+    """``window_support(index == j, margin)`` for every label j < num_labels,
+    from one compiled pass over the index map (H, W) int."""
+    boxes = np.empty((num_labels, 4), np.int64)
+    _label_boxes(np.ascontiguousarray(index, np.int64), boxes)
+    h, w = index.shape
+    return [None if x1 < 0 else (max(x0 - margin, 0), max(y0 - margin, 0), min(x1 + margin + 1, w),
+                                 min(y1 + margin + 1, h)) for x0, y0, x1, y1 in boxes.tolist()]
+
+
+@numba.njit(cache=True, nogil=True)
+def _label_boxes(index, boxes):  # pragma: no cover - compiled
+    """boxes[j] = (first column, first row, last column, last row) of label j; -1s when absent."""
+    h, w = index.shape
+    boxes[:, 0], boxes[:, 1] = w, h
+    boxes[:, 2], boxes[:, 3] = -1, -1
+    for v in range(h):
+        for u in range(w):
+            j = index[v, u]
+            boxes[j, 0] = min(boxes[j, 0], u)
+            boxes[j, 1] = min(boxes[j, 1], v)
+            boxes[j, 2] = max(boxes[j, 2], u)
+            boxes[j, 3] = max(boxes[j, 3], v)
+
+
 def _window_corners(radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Flat indices into an (H+1, W+1) integral image of the four corners of
     every pixel's clipped window, and the windows' areas.

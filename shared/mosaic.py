@@ -39,6 +39,7 @@ Choices where the paper is silent:
 from __future__ import annotations
 
 import cv2
+import numba
 import numpy as np
 from scipy.spatial import Delaunay, QhullError
 
@@ -126,20 +127,34 @@ def _triangle_planes(points: np.ndarray, simplices: np.ndarray, values: np.ndarr
 
     points: (m, 2); simplices: (T, 3) vertex indices; values: (m,). Closed
     form (Cramer's rule) rather than Delaunay.transform, whose LAPACK calls
-    wake OpenBLAS's thread pool for every map. A degenerate triangle (zero
-    area) gets the mean of its vertex values.
+    wake OpenBLAS's thread pool for every map; compiled, as numpy's per-call
+    cost dominates at twenty triangles. A degenerate triangle (zero area)
+    gets the mean of its vertex values.
     """
-    p = points[simplices]  # (T, 3, 2)
-    v = values[simplices]  # (T, 3)
-    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
-    d1, d2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
-    det = e1[:, 0] * e2[:, 1] - e2[:, 0] * e1[:, 1]
-    ok = np.abs(det) > 1e-9
-    safe = np.where(ok, det, 1.0)
-    a = np.where(ok, (d1 * e2[:, 1] - d2 * e1[:, 1]) / safe, 0.0)
-    b = np.where(ok, (e1[:, 0] * d2 - e2[:, 0] * d1) / safe, 0.0)
-    c = np.where(ok, v[:, 0] - a * p[:, 0, 0] - b * p[:, 0, 1], v.mean(axis=1))
-    return np.column_stack([a, b, c])
+    planes = np.empty((len(simplices), 3))
+    _fit_planes(np.ascontiguousarray(points, np.float64), np.ascontiguousarray(simplices, np.int64),
+                np.ascontiguousarray(values, np.float64), planes)
+    return planes
+
+
+@numba.njit(cache=True, nogil=True)
+def _fit_planes(points, simplices, values, planes):  # pragma: no cover - compiled
+    """planes[t] = (a, b, c) of triangle t (``_triangle_planes``), one IEEE
+    operation at a time as numpy would do them."""
+    for t in range(simplices.shape[0]):
+        i0, i1, i2 = simplices[t, 0], simplices[t, 1], simplices[t, 2]
+        e1x, e1y = points[i1, 0] - points[i0, 0], points[i1, 1] - points[i0, 1]
+        e2x, e2y = points[i2, 0] - points[i0, 0], points[i2, 1] - points[i0, 1]
+        d1, d2 = values[i1] - values[i0], values[i2] - values[i0]
+        det = e1x * e2y - e2x * e1y
+        if abs(det) > 1e-9:
+            a = (d1 * e2y - d2 * e1y) / det
+            b = (e1x * d2 - e2x * d1) / det
+            planes[t, 0], planes[t, 1] = a, b
+            planes[t, 2] = values[i0] - a * points[i0, 0] - b * points[i0, 1]
+        else:
+            planes[t, 0], planes[t, 1] = 0.0, 0.0
+            planes[t, 2] = (values[i0] + values[i1] + values[i2]) / 3.0
 
 
 def _rasterise_pieces(points: np.ndarray, values: np.ndarray, labels: np.ndarray,
@@ -193,9 +208,8 @@ def probability_maps(vertices: np.ndarray, values: np.ndarray, size: int = CROP_
     for j in range(n):
         planes.append(_rasterise_pieces(points[j], values[j], labels[j], sum(len(p) for p in planes)))
     table = np.vstack(planes).astype(np.float32)
-    # Planes are in grid px, like the points they were fitted to.
-    ys, xs = np.mgrid[0:grid, 0:grid].astype(np.float32)
-    out = np.take(table[:, 0], labels) * xs + np.take(table[:, 1], labels) * ys + np.take(table[:, 2], labels)
+    out = np.empty(labels.shape, np.float32)
+    _evaluate_planes(table, labels, out)
     outside = labels == 0
     for j in range(n):
         if not outside[j].any():
@@ -211,9 +225,26 @@ def probability_maps(vertices: np.ndarray, values: np.ndarray, size: int = CROP_
         out[j][outside[j]] = inside_values[nearest[outside[j]] - 1]
     # Rasterised edge pixels may sit a fraction of a pixel outside their triangle.
     np.clip(out, min(0.0, values.min()), max(1.0, values.max()), out=out)
-    if step > 1:
-        out = np.stack([cv2.resize(m, (size, size), interpolation=cv2.INTER_LINEAR) for m in out])
-    return out
+    if step == 1:
+        return out
+    full = np.empty((n, size, size), np.float32)
+    for j in range(n):
+        cv2.resize(out[j], (size, size), dst=full[j], interpolation=cv2.INTER_LINEAR)
+    return full
+
+
+@numba.njit(cache=True, nogil=True)
+def _evaluate_planes(table, labels, out):  # pragma: no cover - compiled
+    """out[j, v, u] = a*u + b*v + c with (a, b, c) = table[labels[j, v, u]]:
+    planes in grid px, like the points they were fitted to; float32, in
+    numpy's order of operations ((a*u + b*v) + c)."""
+    n, h, w = labels.shape
+    for j in range(n):
+        for v in range(h):
+            y = np.float32(v)
+            for u in range(w):
+                k = labels[j, v, u]
+                out[j, v, u] = table[k, 0] * np.float32(u) + table[k, 1] * y + table[k, 2]
 
 
 def index_map(maps: np.ndarray, covered: np.ndarray) -> np.ndarray:
@@ -223,13 +254,33 @@ def index_map(maps: np.ndarray, covered: np.ndarray) -> np.ndarray:
     covers a pixel, the argmax over all. Ties pick the lowest j. Returns
     (H, W) int64.
     """
-    # Adding 2 to covered maps ranks every covering image above every other.
-    score = maps + np.float32(2.0) * covered
-    best = score.max(axis=0)
-    index = np.zeros(best.shape, np.int64)
-    for j in range(len(score) - 1, -1, -1):  # descending: the lowest maximal j is written last
-        index[score[j] == best] = j
+    maps = np.ascontiguousarray(maps, np.float32)
+    index = np.empty(maps.shape[1:], np.int64)
+    _argmax_covering(maps, np.ascontiguousarray(covered, np.bool_), index)
     return index
+
+
+@numba.njit(cache=True, nogil=True)
+def _argmax_covering(maps, covered, index):  # pragma: no cover - compiled
+    """index = the first j maximising maps[j] + 2 * covered[j] (float32):
+    adding 2 to covered maps ranks every covering image above every other.
+    Row by row, with selects over one-dimensional views, so that it vectorises."""
+    n, h, w = maps.shape
+    two, zero = np.float32(2.0), np.float32(0.0)
+    best = np.empty(w, np.float32)
+    for v in range(h):
+        out = index[v]
+        first, first_covered = maps[0, v], covered[0, v]
+        for u in range(w):
+            best[u] = first[u] + (two if first_covered[u] else zero)
+            out[u] = 0
+        for j in range(1, n):
+            row, row_covered = maps[j, v], covered[j, v]
+            for u in range(w):
+                score = row[u] + (two if row_covered[u] else zero)
+                higher = score > best[u]
+                best[u] = score if higher else best[u]
+                out[u] = j if higher else out[u]
 
 
 def compose_mosaic(images: np.ndarray, index: np.ndarray) -> np.ndarray:

@@ -125,10 +125,10 @@ def compose_image(index: PoolIndex, pose_2d: np.ndarray, size: int = CROP_SIZE,
     with _timed(timings, "warp", clock):
         # Blending reads image j only where a window meets index == j: warp just that box.
         warped = np.zeros((NUM_JOINTS, size, size, 3), np.uint8)
-        margin = int(radius.max())
-        for j in np.flatnonzero(np.bincount(index_map.ravel(), minlength=NUM_JOINTS)):
-            x0, y0, x1, y1 = box = blending.window_support(index_map == j, margin)
-            warped[j, y0:y1, x0:x1] = mosaic.warp_entry(stored[j], affines[j], size, box)
+        for j, box in enumerate(blending.window_supports(index_map, NUM_JOINTS, int(radius.max()))):
+            if box is not None:
+                x0, y0, x1, y1 = box
+                warped[j, y0:y1, x0:x1] = mosaic.warp_entry(stored[j], affines[j], size, box)
     with _timed(timings, "blend", clock):
         image = blending.blend_images(warped, index_map, radius)
     return Composite(image=image, warped=warped, index=index_map, matches=matches, costs=costs)

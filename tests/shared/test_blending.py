@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from shared.blending import (
-    R_MAX_PX, R_MIN_PX, R_SLOPE, blend_images, blend_images_reference, blend_weights, skeleton_distance, window_counts, window_radius,
-    window_support,
+    R_MAX_PX, R_MIN_PX, R_SLOPE, blend_images, blend_images_reference, blend_weights, skeleton_distance, window_counts,
+    window_radius, window_support, window_supports,
 )
 from shared.skeleton import LIMBS
 
@@ -125,3 +125,11 @@ def test_blend_images_equals_the_reference_bit_for_bit(seed):
                         interpolation=cv2.INTER_NEAREST)).astype(np.int64)
     radius = window_radius(rng.uniform(0, 40, (h, w)))
     np.testing.assert_array_equal(blend_images(images, index, radius), blend_images_reference(images, index, radius))
+
+
+def test_window_supports_equal_window_support_of_each_label():
+    rng = np.random.default_rng(8)
+    index = cv2.resize(rng.integers(0, 5, (5, 6)).astype(np.uint8), (40, 30), interpolation=cv2.INTER_NEAREST)
+    supports = window_supports(index.astype(np.int64), 7, 3)
+    assert supports == [window_support(index == j, 3) for j in range(7)]
+    assert supports[5] is None and supports[6] is None
