@@ -48,7 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.errors import EmptyPoolError, InvalidInputError, ShapeError
-from shared.screening import ScreenTable, build_table, screen
+from shared.screening import ScreenTable, build_table, join_tables, screen
 from shared.skeleton import JOINTS, NEIGHBOURS, NUM_JOINTS
 from shared.sources import Pool
 
@@ -71,12 +71,12 @@ class PairTable:
     """Precomputed features of the pool for one alignment pair (j, i).
 
     candidates: (C,) int64 pool indices with q_j, q_i visible and apart.
-    screen: their canonical coordinates c(q)_k (module doc) and weights
-        w_k^j(q), quantised for ``screening.screen``.
+    span: [start, stop) of their canonical coordinates c(q)_k (module doc)
+        and weights w_k^j(q) in ``PoolIndex.screen``.
     """
 
     candidates: np.ndarray
-    screen: ScreenTable
+    span: tuple[int, int]
 
 
 @dataclass(frozen=True)
@@ -85,10 +85,14 @@ class PoolIndex:
 
     Built once per worker with ``build_index``; searched many times.
     pairs: PairTable per directed pair (j, i) in JOINT_PAIRS.
+    screen: the candidates of all pairs, quantised for ``screening.screen``,
+        pair after pair; rows: (C,) int64 the pool index of each of its rows.
     """
 
     pool: Pool
     pairs: dict[tuple[int, int], PairTable]
+    screen: ScreenTable
+    rows: np.ndarray
 
     def __len__(self) -> int:
         return len(self.pool)
@@ -237,16 +241,19 @@ def build_index(pool: Pool) -> PoolIndex:
     """
     poses, visible = _check_pool(pool)
     zq = _as_complex(poses)
-    pairs: dict[tuple[int, int], PairTable] = {}
+    candidates, tables = [], []
     for j in range(NUM_JOINTS):
         weights = joint_weights(poses, visible, j)
         for i in NEIGHBOURS[j]:
             cand = np.flatnonzero(_is_candidate(zq, visible, j, i))
             z = zq[cand]
             canon = (z - z[:, j:j + 1]) / (z[:, i:i + 1] - z[:, j:j + 1])
-            pairs[j, i] = PairTable(candidates=cand.astype(np.int64),
-                                    screen=build_table(canon, weights[cand], visible[cand]))
-    return PoolIndex(pool=pool, pairs=pairs)
+            candidates.append(cand.astype(np.int64))
+            tables.append(build_table(canon, weights[cand], visible[cand]))
+    screen_table, spans = join_tables(tables)
+    rows = np.concatenate(candidates)
+    pairs = {pair: PairTable(candidates=rows[a:b], span=(int(a), int(b))) for pair, (a, b) in zip(JOINT_PAIRS, spans)}
+    return PoolIndex(pool=pool, pairs=pairs, screen=screen_table, rows=rows)
 
 
 def search(index: PoolIndex, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -266,24 +273,21 @@ def search(index: PoolIndex, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
     # Term i is 0 (c(q)_i = c(p)_i = 1): leave it out of the screen.
     screen_w = weights_p.copy()
     screen_w[np.arange(NUM_JOINTS), neighbours] = 0.0
+    spans = np.array([index.pairs[j, i].span for j, i in enumerate(neighbours)], np.int64)
+    for j in np.flatnonzero(spans[:, 0] == spans[:, 1]):
+        raise EmptyPoolError(f"no pool entry shows both {JOINTS[j]} and {JOINTS[neighbours[j]]}", joint=JOINTS[j])
+    penalties = OCCLUSION_PENALTY_PX / np.abs(zp[neighbours] - zp)
+    kept, counts = screen(index.screen, spans, canon_all, screen_w, penalties)
+    entries = index.rows[kept]  # ascending pool indices within each joint
+    joints = np.repeat(np.arange(NUM_JOINTS), counts)
+    exact = _joint_costs_rows(zp, np.asarray(neighbours), weights_p, pool_poses[entries],
+                              index.pool.visible[entries], joints)
     matches = np.empty(NUM_JOINTS, np.int64)
     transforms = np.empty((NUM_JOINTS, 2, 3))
     costs = np.empty(NUM_JOINTS)
-    finalists = []
-    for j, i in enumerate(neighbours):
-        table = index.pairs[j, i]
-        if len(table.candidates) == 0:
-            raise EmptyPoolError(f"no pool entry shows both {JOINTS[j]} and {JOINTS[i]}", joint=JOINTS[j])
-        penalty = OCCLUSION_PENALTY_PX / abs(zp[i] - zp[j])
-        kept = screen(table.screen, canon_all[j], screen_w[j], penalty)
-        finalists.append(table.candidates[kept])  # ascending pool indices
-    joints = np.repeat(np.arange(NUM_JOINTS), [len(f) for f in finalists])
-    entries = np.concatenate(finalists)
-    exact = _joint_costs_rows(zp, np.asarray(neighbours), weights_p, pool_poses[entries],
-                              index.pool.visible[entries], joints)
     first = 0
     for j, i in enumerate(neighbours):
-        last = first + len(finalists[j])
+        last = first + counts[j]
         winner = first + int(np.argmin(exact[first:last]))  # finalists ascend, so ties keep the lowest index
         matches[j], costs[j] = entries[winner], exact[winner]
         q = pool_poses[matches[j]]

@@ -26,7 +26,9 @@ Every candidate whose lower bound is at most the least upper bound (with a
 relative margin for float32 rounding, ``ROUNDING_MARGIN``, far above the
 few ulps a 14-term float32 sum can lose) is kept, in ascending table order.
 The exact minimum is always among them; the bounds are a few per cent
-apart, so on LSPET about one candidate in ten thousand is.
+apart, so on LSPET about one candidate in ten thousand is. The tables of
+all pairs lie end to end in one ScreenTable, and one compiled call screens
+the spans of the 14 joints of a query.
 
 Memory: 5 bytes per candidate and joint, 12 * 14 * 26 * N / 2.4 in all.
 """
@@ -56,7 +58,8 @@ ABSOLUTE_MARGIN = 1e-6
 
 @dataclass(frozen=True)
 class ScreenTable:
-    """The compact pool of one alignment pair: C candidates, 14 joints.
+    """Compact candidates, C in all, 14 joints each (one pair's, or several
+    pairs' end to end).
 
     x, y: (14, C) int16 canonical coordinates in units of 2^-COORD_BITS,
         clipped to the box (module doc); 0 for occluded joints.
@@ -94,40 +97,73 @@ def build_table(canon: np.ndarray, weights: np.ndarray, visible: np.ndarray) -> 
     )
 
 
-def screen(table: ScreenTable, canon_p: np.ndarray, weights_p: np.ndarray, penalty: float) -> np.ndarray:
-    """Positions (ascending int64) in the table of the candidates that may
-    hold the minimum cost.
+def join_tables(tables: list[ScreenTable]) -> tuple[ScreenTable, np.ndarray]:
+    """The tables end to end, and (len(tables), 2) int64 [start, stop) of each."""
+    sizes = [len(t.clipped) for t in tables]
+    stops = np.cumsum(sizes, dtype=np.int64)
+    joined = ScreenTable(*(np.concatenate([getattr(t, f) for t in tables], axis=-1)
+                           for f in ("x", "y", "levels", "clipped")))
+    return joined, np.stack([stops - sizes, stops], axis=1)
 
-    canon_p: (14,) complex c(p)_k of the query; weights_p: (14,) float64
+
+def screen(table: ScreenTable, spans: np.ndarray, canon_p: np.ndarray, weights_p: np.ndarray,
+           penalties: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The candidates that may hold the minimum cost, for several queries at once.
+
+    spans: (J, 2) [start, stop) in the table of each query's candidates;
+    canon_p: (J, 14) complex c(p)_k of each; weights_p: (J, 14) float64
     w_k(p), 0 for the joints to leave out (k = j, and k = i, whose term is 0);
-    penalty: the occlusion penalty over |p_i - p_j| (canonical units).
+    penalties: (J,) the occlusion penalty over |p_i - p_j| (canonical units).
+    Returns (positions in the table, ascending within each query's span,
+    all queries' end to end; (J,) int64 how many each).
     """
     px, py = _clip(canon_p.real), _clip(canon_p.imag)
     shift = np.abs(canon_p - (px + 1j * py)) * (1.0 + ROUNDING_MARGIN)
-    return _finalists(table.x, table.y, table.levels, table.clipped, px.astype(np.float32), py.astype(np.float32),
-                      shift, weights_p.astype(np.float32), np.float32(penalty),
-                      np.empty(table.x.shape[1], np.float32))
+    longest = int(np.max(spans[:, 1] - spans[:, 0]))
+    return _screen_spans(table.x, table.y, table.levels, table.clipped, np.ascontiguousarray(spans, np.int64),
+                         px.astype(np.float32), py.astype(np.float32), shift, weights_p.astype(np.float32),
+                         np.asarray(penalties, np.float32), np.empty(longest, np.float32))
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _finalists(xs, ys, levels, clipped, px, py, shift, wp, penalty, lower):  # pragma: no cover - compiled
-    """The positions whose lower bound is within the margins of an upper bound
-    on the minimum: that of the unclipped candidate with the least lower bound.
+def _screen_spans(xs, ys, levels, clipped, spans, px, py, shift, wp, penalties, lower):  # pragma: no cover - compiled
+    """``screen``: each span's finalists (``_finalists``), end to end."""
+    kept = np.empty(1024, np.int64)
+    counts = np.zeros(spans.shape[0], np.int64)
+    total = 0
+    for q in range(spans.shape[0]):
+        start, stop = spans[q, 0], spans[q, 1]
+        found = _finalists(xs, ys, levels, clipped, start, stop, px[q], py[q], shift[q], wp[q], penalties[q], lower)
+        if total + found.shape[0] > kept.shape[0]:
+            grown = np.empty(2 * (total + found.shape[0]), np.int64)
+            grown[:total] = kept[:total]
+            kept = grown
+        kept[total:total + found.shape[0]] = found
+        counts[q] = found.shape[0]
+        total += found.shape[0]
+    return kept[:total], counts
 
-    lower[n] gets sum_k (w_k(p) + level_k / WEIGHT_LEVELS) * distance_k (the
-    occlusion term where occluded); the true cost is at least lower[n] -
-    DISTANCE_SLACK * total, total bounding the sum of the weights (those of
-    p plus at most 1 for those of q). -1 in the threshold's place: none kept
-    can be ruled out (every candidate clipped), all are returned.
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _finalists(xs, ys, levels, clipped, start, stop, px, py, shift, wp, penalty, lower):  # pragma: no cover - compiled
+    """The positions in [start, stop) whose lower bound is within the margins
+    of an upper bound on the minimum: that of the unclipped candidate with
+    the least lower bound.
+
+    lower[n - start] gets sum_k (w_k(p) + level_k / WEIGHT_LEVELS) *
+    distance_k (the occlusion term where occluded); the true cost is at
+    least that minus DISTANCE_SLACK * total, total bounding the sum of the
+    weights (those of p plus at most 1 for those of q). When every candidate
+    is clipped, none can be ruled out and all are returned.
     """
-    _lower_sums(xs, ys, levels, px, py, wp, penalty, lower)
-    count = lower.shape[0]
+    _lower_sums(xs, ys, levels, start, stop, px, py, wp, penalty, lower)
+    count = stop - start
     best, best_n = np.inf, -1
     for n in range(count):
-        if not clipped[n] and lower[n] < best:
-            best, best_n = lower[n], n
+        if not clipped[start + n] and lower[n] < best:
+            best, best_n = lower[n], start + n
     if best_n < 0:
-        return np.arange(count)
+        return np.arange(start, stop)
     upper = _upper_bound(xs, ys, levels, px, py, shift, wp, penalty, best_n)
     total = 1.0 + np.sum(wp.astype(np.float64))
     threshold = upper * (1.0 + ROUNDING_MARGIN) + ABSOLUTE_MARGIN + DISTANCE_SLACK * total
@@ -140,29 +176,32 @@ def _finalists(xs, ys, levels, clipped, px, py, shift, wp, penalty, lower):  # p
     kept = 0
     for n in range(count):
         if lower[n] * floor <= threshold:
-            out[kept] = n
+            out[kept] = start + n
             kept += 1
     return out
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _lower_sums(xs, ys, levels, px, py, wp, penalty, lower):  # pragma: no cover - compiled
-    """lower[n] = the weighted distance sum of ``_finalists`` for every candidate.
+def _lower_sums(xs, ys, levels, start, stop, px, py, wp, penalty, lower):  # pragma: no cover - compiled
+    """lower[n - start] = the weighted distance sum of ``_finalists`` for
+    every candidate n in [start, stop).
 
     The inner loop runs over one-dimensional rows, and computes the term
     before it selects: LLVM vectorises that, and not a conditional
     expression that holds the arithmetic (five times slower).
     """
-    num_joints, count = xs.shape
     step = np.float32(2.0 ** -COORD_BITS)
     unit = np.float32(1.0 / WEIGHT_LEVELS)
-    lower[:] = 0.0
-    for k in range(num_joints):
+    count = stop - start
+    lower[:count] = 0.0
+    for k in range(xs.shape[0]):
         w = wp[k]
         if w == 0.0:
             continue
         occluded_term = w * penalty
-        row_x, row_y, row_level = xs[k], ys[k], levels[k]
+        # One-dimensional slices of rows: numba proves them contiguous
+        # (not xs[k, start:stop]), and LLVM vectorises the loop.
+        row_x, row_y, row_level = xs[k][start:stop], ys[k][start:stop], levels[k][start:stop]
         qx, qy = px[k], py[k]
         for n in range(count):
             dx = np.float32(row_x[n]) * step - qx
