@@ -170,9 +170,9 @@ def _rasterise_pieces(points: np.ndarray, values: np.ndarray, labels: np.ndarray
     except (QhullError, ValueError):
         tri = None
     if tri is not None and len(tri.simplices):
-        fixed = np.round(points * (1 << _SHIFT_BITS)).astype(np.int32)
-        for t, simplex in enumerate(tri.simplices):
-            cv2.fillConvexPoly(labels, fixed[simplex], first_label + t, cv2.LINE_8, _SHIFT_BITS)
+        corners = np.round(points * (1 << _SHIFT_BITS)).astype(np.int32)[tri.simplices]  # (T, 3, 2)
+        for t, corner in enumerate(corners, first_label):
+            cv2.fillConvexPoly(labels, corner, t, cv2.LINE_8, _SHIFT_BITS)
         return _triangle_planes(points, tri.simplices, values)
     g = labels.shape[0]
     for k in np.flatnonzero(np.all((points >= -0.5) & (points < g - 0.5), axis=1)):
