@@ -64,6 +64,8 @@ OCCLUSION_PENALTY_PX = 25.0
 #: The 26 directed (j, i) pairs of connected joints, i.e. every alignment the
 #: search can need.
 JOINT_PAIRS: tuple[tuple[int, int], ...] = tuple((j, i) for j in range(NUM_JOINTS) for i in NEIGHBOURS[j])
+#: NEIGHBOURS as a (14, most) table, each row padded with j itself.
+_NEIGHBOUR_TABLE = np.array([list(n) + [j] * (max(map(len, NEIGHBOURS)) - len(n)) for j, n in enumerate(NEIGHBOURS)])
 
 
 @dataclass(frozen=True)
@@ -142,8 +144,10 @@ def _query_features(p: np.ndarray) -> tuple[np.ndarray, list[int], np.ndarray]:
     """
     zp = _as_complex(p)
     distance = np.abs(zp[None, :] - zp[:, None])  # [j, k] = |z_k - z_j|
-    neighbours = [NEIGHBOURS[j][int(np.argmax(distance[j, list(NEIGHBOURS[j])]))] for j in range(NUM_JOINTS)]
-    return zp, neighbours, _normalised_inverse(distance, ~np.eye(NUM_JOINTS, dtype=bool))
+    rows = np.arange(NUM_JOINTS)[:, None]
+    # argmax keeps the first maximum: a neighbour before the padding (distance 0 to j itself).
+    farthest = _NEIGHBOUR_TABLE[rows[:, 0], np.argmax(distance[rows, _NEIGHBOUR_TABLE], axis=1)]
+    return zp, farthest.tolist(), _normalised_inverse(distance, ~np.eye(NUM_JOINTS, dtype=bool))
 
 
 def farthest_neighbour(pose: np.ndarray, j: int) -> int:
@@ -196,17 +200,21 @@ def _joint_costs(zp: np.ndarray, i: int, wp: np.ndarray, q: np.ndarray, q_visibl
 def check_query(p: np.ndarray) -> np.ndarray:
     """Validate a query pose: (14, 2) finite px, every joint's farthest
     neighbour at least MIN_DISTANCE_PX away. Returns it as float64."""
+    return _checked_features(p)[0]
+
+
+def _checked_features(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[int], np.ndarray]:
+    """``check_query`` and then ``_query_features``: (p float64, zp, neighbours, weights)."""
     p = np.asarray(p, np.float64)
     if p.shape != (NUM_JOINTS, 2):
         raise ShapeError("query pose", (NUM_JOINTS, 2), p.shape)
     if not np.all(np.isfinite(p)):
         raise InvalidInputError("query pose contains NaN or inf")
-    zp, neighbours, _ = _query_features(p)
-    for j, i in enumerate(neighbours):
-        if abs(zp[i] - zp[j]) < MIN_DISTANCE_PX:
-            raise InvalidInputError(f"degenerate query pose: {JOINTS[j]} coincides with all its neighbours",
-                                    joint=JOINTS[j])
-    return p
+    zp, neighbours, weights = _query_features(p)
+    for j in np.flatnonzero(np.abs(zp[neighbours] - zp) < MIN_DISTANCE_PX)[:1]:
+        raise InvalidInputError(f"degenerate query pose: {JOINTS[j]} coincides with all its neighbours",
+                                joint=JOINTS[j])
+    return p, zp, neighbours, weights
 
 
 def _check_pool(pool: Pool) -> tuple[np.ndarray, np.ndarray]:
@@ -266,9 +274,8 @@ def search(index: PoolIndex, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
     ``search_brute_force`` bit for bit. Raises InvalidInputError for a bad
     query and EmptyPoolError when a joint has no candidate at all.
     """
-    p = check_query(p)
+    p, zp, neighbours, weights_p = _checked_features(p)
     pool_poses = index.pool.poses
-    zp, neighbours, weights_p = _query_features(p)
     canon_all = (zp[None, :] - zp[:, None]) / (zp[neighbours] - zp)[:, None]  # [j, k] = c(p)_k for joint j
     # Term i is 0 (c(q)_i = c(p)_i = 1): leave it out of the screen.
     screen_w = weights_p.copy()

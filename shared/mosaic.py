@@ -256,7 +256,7 @@ def index_map(maps: np.ndarray, covered: np.ndarray) -> np.ndarray:
     """
     maps = np.ascontiguousarray(maps, np.float32)
     index = np.empty(maps.shape[1:], np.int64)
-    _argmax_covering(maps, np.ascontiguousarray(covered, np.bool_), index)
+    _argmax_covering(maps, np.ascontiguousarray(covered, np.bool_).view(np.uint8), index)
     return index
 
 
@@ -264,23 +264,27 @@ def index_map(maps: np.ndarray, covered: np.ndarray) -> np.ndarray:
 def _argmax_covering(maps, covered, index):  # pragma: no cover - compiled
     """index = the first j maximising maps[j] + 2 * covered[j] (float32):
     adding 2 to covered maps ranks every covering image above every other.
-    Row by row, with selects over one-dimensional views, so that it vectorises."""
+    Row by row over one-dimensional views, with arithmetic and selects only
+    (covered as 0/1 bytes), so that it vectorises."""
     n, h, w = maps.shape
-    two, zero = np.float32(2.0), np.float32(0.0)
+    two = np.float32(2.0)
     best = np.empty(w, np.float32)
+    found = np.empty(w, np.int32)
     for v in range(h):
-        out = index[v]
         first, first_covered = maps[0, v], covered[0, v]
         for u in range(w):
-            best[u] = first[u] + (two if first_covered[u] else zero)
-            out[u] = 0
+            best[u] = first[u] + two * np.float32(first_covered[u])
+            found[u] = 0
         for j in range(1, n):
             row, row_covered = maps[j, v], covered[j, v]
             for u in range(w):
-                score = row[u] + (two if row_covered[u] else zero)
+                score = row[u] + two * np.float32(row_covered[u])
                 higher = score > best[u]
                 best[u] = score if higher else best[u]
-                out[u] = j if higher else out[u]
+                found[u] = j if higher else found[u]
+        out = index[v]
+        for u in range(w):
+            out[u] = found[u]
 
 
 def compose_mosaic(images: np.ndarray, index: np.ndarray) -> np.ndarray:
