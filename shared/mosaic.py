@@ -90,6 +90,14 @@ def warp_entry(image: np.ndarray, affine: np.ndarray, size: int = CROP_SIZE,
                           borderMode=cv2.BORDER_REPLICATE)
 
 
+def coverage_masks(image_shapes: list[tuple[int, ...]], affines: list[np.ndarray], size: int = CROP_SIZE) -> np.ndarray:
+    """(n, size, size) bool: ``coverage_mask`` of each image, drawn into one array."""
+    masks = np.zeros((len(affines), size, size), np.uint8)
+    for mask, shape, affine in zip(masks, image_shapes, affines):
+        _draw_coverage(mask, shape, affine)
+    return masks.view(bool)
+
+
 def coverage_mask(image_shape: tuple[int, ...], affine: np.ndarray, size: int = CROP_SIZE) -> np.ndarray:
     """(size, size) bool: frame pixels whose source point lies in the image.
 
@@ -97,11 +105,16 @@ def coverage_mask(image_shape: tuple[int, ...], affine: np.ndarray, size: int = 
     ``warp_entry``. The covered region is the parallelogram image of the
     source rectangle [0, W-1] x [0, H-1].
     """
+    mask = np.zeros((size, size), np.uint8)
+    _draw_coverage(mask, image_shape, affine)
+    return mask.astype(bool)
+
+
+def _draw_coverage(mask: np.ndarray, image_shape: tuple[int, ...], affine: np.ndarray) -> None:
+    """Set mask (size, size) uint8 to 1 where ``coverage_mask`` is True."""
     h, w = image_shape[:2]
     corners = apply_affine(np.array([[0.0, 0.0], [w - 1.0, 0.0], [w - 1.0, h - 1.0], [0.0, h - 1.0]]), affine)
-    mask = np.zeros((size, size), np.uint8)
     cv2.fillConvexPoly(mask, np.round(corners * (1 << _SHIFT_BITS)).astype(np.int32), 1, cv2.LINE_8, _SHIFT_BITS)
-    return mask.astype(bool)
 
 
 def map_vertices(p: np.ndarray, aligned: np.ndarray, visible: np.ndarray,
@@ -214,15 +227,14 @@ def probability_maps(vertices: np.ndarray, values: np.ndarray, size: int = CROP_
     for j in range(n):
         if not outside[j].any():
             continue
-        inside_values = out[j][~outside[j]]
-        if inside_values.size == 0:
+        if outside[j].all():
             out[j] = values[j].max()
             continue
         # Nearest drawn pixel of every other pixel; DIST_LABEL_PIXEL numbers
         # the zero pixels 1, 2, ... in scan order.
-        _, nearest = cv2.distanceTransformWithLabels(outside[j].astype(np.uint8), cv2.DIST_L2, 5,
+        _, nearest = cv2.distanceTransformWithLabels(outside[j].view(np.uint8), cv2.DIST_L2, 5,
                                                      labelType=cv2.DIST_LABEL_PIXEL)
-        out[j][outside[j]] = inside_values[nearest[outside[j]] - 1]
+        _fill_from_nearest(out[j], outside[j].view(np.uint8), nearest)
     # Rasterised edge pixels may sit a fraction of a pixel outside their triangle.
     np.clip(out, min(0.0, values.min()), max(1.0, values.max()), out=out)
     if step == 1:
@@ -231,6 +243,24 @@ def probability_maps(vertices: np.ndarray, values: np.ndarray, size: int = CROP_
     for j in range(n):
         cv2.resize(out[j], (size, size), dst=full[j], interpolation=cv2.INTER_LINEAR)
     return full
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_from_nearest(out, outside, nearest):  # pragma: no cover - compiled
+    """out[v, u] = the value of drawn pixel number nearest[v, u] (1, 2, ...
+    in scan order) wherever outside[v, u]."""
+    h, w = out.shape
+    drawn = np.empty(h * w, np.float32)
+    count = 0
+    for v in range(h):
+        for u in range(w):
+            if not outside[v, u]:
+                drawn[count] = out[v, u]
+                count += 1
+    for v in range(h):
+        for u in range(w):
+            if outside[v, u]:
+                out[v, u] = drawn[nearest[v, u] - 1]
 
 
 @numba.njit(cache=True, nogil=True)

@@ -115,7 +115,7 @@ def compose_image(index: PoolIndex, pose_2d: np.ndarray, size: int = CROP_SIZE,
         stored = [pool.images[int(pool.image_index[m])] for m in matches]
         affines = [mosaic.source_affine(t, im.shape[1], bool(pool.mirrored[m]))
                    for m, t, im in zip(matches, transforms, stored)]
-        covered = np.stack([mosaic.coverage_mask(im.shape, a, size) for im, a in zip(stored, affines)])
+        covered = mosaic.coverage_masks([im.shape for im in stored], affines, size)
         vertices, values = zip(*(
             mosaic.map_vertices(pose_2d, mosaic.align_pose(pool.poses[m], t), pool.visible[m])
             for m, t in zip(matches, transforms)))

@@ -9,7 +9,7 @@ from shared.camera import apply_affine
 from shared.errors import InvalidInputError
 from shared.matching import similarity_affine
 from shared.mosaic import (
-    SIGMA_PX, compose_mosaic, coverage_mask, index_map, map_vertices, mirror_affine, probability_maps,
+    SIGMA_PX, compose_mosaic, coverage_mask, coverage_masks, index_map, map_vertices, mirror_affine, probability_maps,
     source_affine, warp_entry,
 )
 from shared.skeleton import NUM_JOINTS, flip_joints
@@ -160,3 +160,13 @@ def test_warp_entry_box_equals_the_slice_of_the_whole_warp():
     whole = warp_entry(image, affine, 220)
     part = warp_entry(image, affine, 220, box=(13, 40, 150, 97))
     np.testing.assert_array_equal(part, whole[40:97, 13:150])
+
+
+def test_coverage_masks_stack_the_coverage_mask_of_each_image():
+    shapes = [(40, 60, 3), (100, 80, 3)]
+    affines = [np.array([[1.0, 0.0, 10.0], [0.0, 1.0, 20.0]]), similarity_affine(
+        np.array([5.0, 7.0]), np.array([50.0, 70.0]), np.array([30.0, 20.0]), np.array([170.0, 200.0]))]
+    masks = coverage_masks(shapes, affines, 220)
+    assert masks.dtype == bool and masks.shape == (2, 220, 220)
+    for mask, shape, affine in zip(masks, shapes, affines):
+        np.testing.assert_array_equal(mask, coverage_mask(shape, affine, 220))
