@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
+from scipy.spatial import Delaunay
 
 from shared.camera import apply_affine
 from shared.errors import InvalidInputError
@@ -170,3 +172,50 @@ def test_coverage_masks_stack_the_coverage_mask_of_each_image():
     assert masks.dtype == bool and masks.shape == (2, 220, 220)
     for mask, shape, affine in zip(masks, shapes, affines):
         np.testing.assert_array_equal(mask, coverage_mask(shape, affine, 220))
+
+
+def numpy_probability_maps(vertices: np.ndarray, values: np.ndarray, size: int, step: int) -> np.ndarray:
+    """The maps as numpy computes them (Qhull, cv2 rasterisation, numpy planes
+    and fill): the reference the compiled passes must equal bit for bit."""
+    points = (vertices - (step - 1) / 2.0) / step
+    grid = size // step
+    labels = np.zeros((len(values), grid, grid), np.int32)
+    planes = [np.zeros((1, 3))]
+    for j, (pts, vals) in enumerate(zip(points, values)):
+        simplices = Delaunay(pts).simplices
+        fixed = np.round(pts * 16).astype(np.int32)
+        first = sum(len(p) for p in planes)
+        for t, simplex in enumerate(simplices):
+            cv2.fillConvexPoly(labels[j], fixed[simplex], first + t, cv2.LINE_8, 4)
+        p, v = pts[simplices], vals[simplices]
+        e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+        d1, d2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+        det = e1[:, 0] * e2[:, 1] - e2[:, 0] * e1[:, 1]
+        a, b = (d1 * e2[:, 1] - d2 * e1[:, 1]) / det, (e1[:, 0] * d2 - e2[:, 0] * d1) / det
+        planes.append(np.column_stack([a, b, v[:, 0] - a * p[:, 0, 0] - b * p[:, 0, 1]]))
+    table = np.vstack(planes).astype(np.float32)
+    ys, xs = np.mgrid[0:grid, 0:grid].astype(np.float32)
+    out = np.take(table[:, 0], labels) * xs + np.take(table[:, 1], labels) * ys + np.take(table[:, 2], labels)
+    for j, outside in enumerate(labels == 0):
+        _, nearest = cv2.distanceTransformWithLabels(outside.astype(np.uint8), cv2.DIST_L2, 5,
+                                                     labelType=cv2.DIST_LABEL_PIXEL)
+        out[j][outside] = out[j][~outside][nearest[outside] - 1]
+    np.clip(out, min(0.0, values.min()), max(1.0, values.max()), out=out)
+    return np.stack([cv2.resize(m, (size, size), interpolation=cv2.INTER_LINEAR) for m in out]) if step > 1 else out
+
+
+@pytest.mark.parametrize("step", [1, 4])
+def test_probability_maps_and_index_map_equal_numpy_bit_for_bit(step):
+    """The compiled plane fits, plane evaluation, outside fill and covering
+    argmax give numpy's results exactly on fixed random matches: tolerance 0."""
+    rng = np.random.default_rng(11)
+    vertices = rng.uniform(-20, 240, (6, NUM_JOINTS, 2))
+    values = rng.random((6, NUM_JOINTS)) * (rng.random((6, NUM_JOINTS)) > 0.2)
+    maps = probability_maps(vertices, values, 220, step)
+    np.testing.assert_array_equal(maps, numpy_probability_maps(vertices, values, 220, step))
+    covered = rng.random((6, 220, 220)) < 0.7
+    covered[:, :40] = False  # a band no image covers: the plain argmax decides
+    maps[:, ::7] = maps[0, ::7]  # ties, which the lowest index wins
+    score = maps + np.float32(2.0) * covered
+    expected = np.argmax(score == score.max(axis=0), axis=0)
+    np.testing.assert_array_equal(index_map(maps, covered), expected)
