@@ -121,14 +121,15 @@ def map_vertices(p: np.ndarray, aligned: np.ndarray, visible: np.ndarray,
                  sigma: float = SIGMA_PX) -> tuple[np.ndarray, np.ndarray]:
     """Vertices and vertex values of one match's probability map.
 
-    p: (14, 2) px query pose; aligned: (14, 2) px, the match's joints under
-    its similarity (q'); visible: (14,) bool, the match's visibility.
-    Returns (vertices (14, 2) px, values (14,) float64): q'_k with
-    exp(-d_E(p_k, q'_k)^2 / sigma^2) for visible k, p_k with 0 for occluded k.
+    p: (14, 2) px query pose; aligned: (..., 14, 2) px, the match's joints
+    under its similarity (q'); visible: (..., 14) bool, the match's
+    visibility. Returns (vertices (..., 14, 2) px, values (..., 14) float64):
+    q'_k with exp(-d_E(p_k, q'_k)^2 / sigma^2) for visible k, p_k with 0 for
+    occluded k.
     """
     visible = np.asarray(visible, bool)
     d2 = np.sum((np.asarray(p, np.float64) - aligned) ** 2, axis=-1)
-    vertices = np.where(visible[:, None], aligned, p)
+    vertices = np.where(visible[..., None], aligned, p)
     values = np.where(visible, np.exp(-d2 / sigma ** 2), 0.0)
     return vertices, values
 
@@ -326,5 +327,6 @@ def compose_mosaic(images: np.ndarray, index: np.ndarray) -> np.ndarray:
 
 
 def align_pose(pose: np.ndarray, transform: np.ndarray) -> np.ndarray:
-    """(14, 2) px of a pool pose under a (2, 3) similarity."""
-    return apply_affine(np.asarray(pose, np.float64), transform)
+    """(..., 14, 2) px of pool poses under (..., 2, 3) similarities (one per pose)."""
+    transform = np.asarray(transform, np.float64)
+    return np.asarray(pose, np.float64) @ np.swapaxes(transform[..., :2], -1, -2) + transform[..., None, :, 2]

@@ -116,10 +116,9 @@ def compose_image(index: PoolIndex, pose_2d: np.ndarray, size: int = CROP_SIZE,
         affines = [mosaic.source_affine(t, im.shape[1], bool(pool.mirrored[m]))
                    for m, t, im in zip(matches, transforms, stored)]
         covered = mosaic.coverage_masks([im.shape for im in stored], affines, size)
-        vertices, values = zip(*(
-            mosaic.map_vertices(pose_2d, mosaic.align_pose(pool.poses[m], t), pool.visible[m])
-            for m, t in zip(matches, transforms)))
-        maps = mosaic.probability_maps(np.stack(vertices), np.stack(values), size, MAP_STEP)
+        aligned = mosaic.align_pose(np.asarray(pool.poses[matches], np.float64), transforms)
+        vertices, values = mosaic.map_vertices(pose_2d, aligned, pool.visible[matches])
+        maps = mosaic.probability_maps(vertices, values, size, MAP_STEP)
         index_map = mosaic.index_map(maps, covered)
         radius = blending.window_radius(blending.skeleton_distance(pose_2d, size))
     with _timed(timings, "warp", clock):
