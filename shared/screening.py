@@ -11,8 +11,8 @@ a candidate's cost over the query's |p_i - p_j| is
 The table stores c(q)_k as int16 multiples of 2^-COORD_BITS, clipped to the
 box [-32, 32), and w_k(q) as a uint8 level floor(w * WEIGHT_LEVELS) (so
 level / WEIGHT_LEVELS <= w < (level + 1) / WEIGHT_LEVELS); OCCLUDED marks an
-occluded joint. From them one vectorised pass gives, per candidate, a lower
-bound of its cost and, where no coordinate was clipped, an upper bound:
+occluded joint. From them a candidate's cost has a lower bound and, where
+no coordinate was clipped, an upper bound:
 
 - a rounded coordinate is within 2^-(COORD_BITS+1) of the clipped one per
   axis, so the computed distance is within ``DISTANCE_SLACK`` of the
@@ -22,15 +22,19 @@ bound of its cost and, where no coordinate was clipped, an upper bound:
   most the true one; the true distance of an unclipped candidate is at most
   the computed one plus the slack plus how far clipping moved the query.
 
-Every candidate whose lower bound is at most the least upper bound (with a
-relative margin for float32 rounding, ``ROUNDING_MARGIN``, far above the
-few ulps a 14-term float32 sum can lose) is kept, in ascending table order.
-The exact minimum is always among them; the bounds are a few per cent
+One vectorised pass gives every candidate its lower bound; the unclipped
+candidate with the least one gives the upper bound, and every candidate
+whose lower bound is at most that (with a relative margin for float32
+rounding, ``ROUNDING_MARGIN``, far above the few ulps a 14-term float32 sum
+can lose) is kept, in ascending table order. The exact minimum is always
+among them; the bounds are a few per cent
 apart, so on LSPET about one candidate in ten thousand is. The tables of
 all pairs lie end to end in one ScreenTable, and one compiled call screens
 the spans of the 14 joints of a query.
 
-Memory: 5 bytes per candidate and joint, 12 * 14 * 26 * N / 2.4 in all.
+Memory: 5 bytes per candidate and joint, at most 5 * 14 * 26 * N bytes for a
+pool of N (146 MB at N = 80k), against 12 for the float32 coordinates and
+weights.
 """
 
 from __future__ import annotations
