@@ -39,6 +39,7 @@ Choices where the paper is silent:
 from __future__ import annotations
 
 import cv2
+import numba
 import numpy as np
 from scipy.spatial import Delaunay, QhullError
 
@@ -89,6 +90,14 @@ def warp_entry(image: np.ndarray, affine: np.ndarray, size: int = CROP_SIZE,
                           borderMode=cv2.BORDER_REPLICATE)
 
 
+def coverage_masks(image_shapes: list[tuple[int, ...]], affines: list[np.ndarray], size: int = CROP_SIZE) -> np.ndarray:
+    """(n, size, size) bool: ``coverage_mask`` of each image, drawn into one array."""
+    masks = np.zeros((len(affines), size, size), np.uint8)
+    for mask, shape, affine in zip(masks, image_shapes, affines):
+        _draw_coverage(mask, shape, affine)
+    return masks.view(bool)
+
+
 def coverage_mask(image_shape: tuple[int, ...], affine: np.ndarray, size: int = CROP_SIZE) -> np.ndarray:
     """(size, size) bool: frame pixels whose source point lies in the image.
 
@@ -96,25 +105,31 @@ def coverage_mask(image_shape: tuple[int, ...], affine: np.ndarray, size: int = 
     ``warp_entry``. The covered region is the parallelogram image of the
     source rectangle [0, W-1] x [0, H-1].
     """
+    mask = np.zeros((size, size), np.uint8)
+    _draw_coverage(mask, image_shape, affine)
+    return mask.astype(bool)
+
+
+def _draw_coverage(mask: np.ndarray, image_shape: tuple[int, ...], affine: np.ndarray) -> None:
+    """Set mask (size, size) uint8 to 1 where ``coverage_mask`` is True."""
     h, w = image_shape[:2]
     corners = apply_affine(np.array([[0.0, 0.0], [w - 1.0, 0.0], [w - 1.0, h - 1.0], [0.0, h - 1.0]]), affine)
-    mask = np.zeros((size, size), np.uint8)
     cv2.fillConvexPoly(mask, np.round(corners * (1 << _SHIFT_BITS)).astype(np.int32), 1, cv2.LINE_8, _SHIFT_BITS)
-    return mask.astype(bool)
 
 
 def map_vertices(p: np.ndarray, aligned: np.ndarray, visible: np.ndarray,
                  sigma: float = SIGMA_PX) -> tuple[np.ndarray, np.ndarray]:
     """Vertices and vertex values of one match's probability map.
 
-    p: (14, 2) px query pose; aligned: (14, 2) px, the match's joints under
-    its similarity (q'); visible: (14,) bool, the match's visibility.
-    Returns (vertices (14, 2) px, values (14,) float64): q'_k with
-    exp(-d_E(p_k, q'_k)^2 / sigma^2) for visible k, p_k with 0 for occluded k.
+    p: (14, 2) px query pose; aligned: (..., 14, 2) px, the match's joints
+    under its similarity (q'); visible: (..., 14) bool, the match's
+    visibility. Returns (vertices (..., 14, 2) px, values (..., 14) float64):
+    q'_k with exp(-d_E(p_k, q'_k)^2 / sigma^2) for visible k, p_k with 0 for
+    occluded k.
     """
     visible = np.asarray(visible, bool)
     d2 = np.sum((np.asarray(p, np.float64) - aligned) ** 2, axis=-1)
-    vertices = np.where(visible[:, None], aligned, p)
+    vertices = np.where(visible[..., None], aligned, p)
     values = np.where(visible, np.exp(-d2 / sigma ** 2), 0.0)
     return vertices, values
 
@@ -126,20 +141,34 @@ def _triangle_planes(points: np.ndarray, simplices: np.ndarray, values: np.ndarr
 
     points: (m, 2); simplices: (T, 3) vertex indices; values: (m,). Closed
     form (Cramer's rule) rather than Delaunay.transform, whose LAPACK calls
-    wake OpenBLAS's thread pool for every map. A degenerate triangle (zero
-    area) gets the mean of its vertex values.
+    wake OpenBLAS's thread pool for every map; compiled, as numpy's per-call
+    cost dominates at twenty triangles. A degenerate triangle (zero area)
+    gets the mean of its vertex values.
     """
-    p = points[simplices]  # (T, 3, 2)
-    v = values[simplices]  # (T, 3)
-    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
-    d1, d2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
-    det = e1[:, 0] * e2[:, 1] - e2[:, 0] * e1[:, 1]
-    ok = np.abs(det) > 1e-9
-    safe = np.where(ok, det, 1.0)
-    a = np.where(ok, (d1 * e2[:, 1] - d2 * e1[:, 1]) / safe, 0.0)
-    b = np.where(ok, (e1[:, 0] * d2 - e2[:, 0] * d1) / safe, 0.0)
-    c = np.where(ok, v[:, 0] - a * p[:, 0, 0] - b * p[:, 0, 1], v.mean(axis=1))
-    return np.column_stack([a, b, c])
+    planes = np.empty((len(simplices), 3))
+    _fit_planes(np.ascontiguousarray(points, np.float64), np.ascontiguousarray(simplices, np.int64),
+                np.ascontiguousarray(values, np.float64), planes)
+    return planes
+
+
+@numba.njit(cache=True, nogil=True)
+def _fit_planes(points, simplices, values, planes):  # pragma: no cover - compiled
+    """planes[t] = (a, b, c) of triangle t (``_triangle_planes``), one IEEE
+    operation at a time as numpy would do them."""
+    for t in range(simplices.shape[0]):
+        i0, i1, i2 = simplices[t, 0], simplices[t, 1], simplices[t, 2]
+        e1x, e1y = points[i1, 0] - points[i0, 0], points[i1, 1] - points[i0, 1]
+        e2x, e2y = points[i2, 0] - points[i0, 0], points[i2, 1] - points[i0, 1]
+        d1, d2 = values[i1] - values[i0], values[i2] - values[i0]
+        det = e1x * e2y - e2x * e1y
+        if abs(det) > 1e-9:
+            a = (d1 * e2y - d2 * e1y) / det
+            b = (e1x * d2 - e2x * d1) / det
+            planes[t, 0], planes[t, 1] = a, b
+            planes[t, 2] = values[i0] - a * points[i0, 0] - b * points[i0, 1]
+        else:
+            planes[t, 0], planes[t, 1] = 0.0, 0.0
+            planes[t, 2] = (values[i0] + values[i1] + values[i2]) / 3.0
 
 
 def _rasterise_pieces(points: np.ndarray, values: np.ndarray, labels: np.ndarray,
@@ -155,9 +184,9 @@ def _rasterise_pieces(points: np.ndarray, values: np.ndarray, labels: np.ndarray
     except (QhullError, ValueError):
         tri = None
     if tri is not None and len(tri.simplices):
-        fixed = np.round(points * (1 << _SHIFT_BITS)).astype(np.int32)
-        for t, simplex in enumerate(tri.simplices):
-            cv2.fillConvexPoly(labels, fixed[simplex], first_label + t, cv2.LINE_8, _SHIFT_BITS)
+        corners = np.round(points * (1 << _SHIFT_BITS)).astype(np.int32)[tri.simplices]  # (T, 3, 2)
+        for t, corner in enumerate(corners, first_label):
+            cv2.fillConvexPoly(labels, corner, t, cv2.LINE_8, _SHIFT_BITS)
         return _triangle_planes(points, tri.simplices, values)
     g = labels.shape[0]
     for k in np.flatnonzero(np.all((points >= -0.5) & (points < g - 0.5), axis=1)):
@@ -193,27 +222,60 @@ def probability_maps(vertices: np.ndarray, values: np.ndarray, size: int = CROP_
     for j in range(n):
         planes.append(_rasterise_pieces(points[j], values[j], labels[j], sum(len(p) for p in planes)))
     table = np.vstack(planes).astype(np.float32)
-    # Planes are in grid px, like the points they were fitted to.
-    ys, xs = np.mgrid[0:grid, 0:grid].astype(np.float32)
-    out = np.take(table[:, 0], labels) * xs + np.take(table[:, 1], labels) * ys + np.take(table[:, 2], labels)
+    out = np.empty(labels.shape, np.float32)
+    _evaluate_planes(table, labels, out)
     outside = labels == 0
     for j in range(n):
         if not outside[j].any():
             continue
-        inside_values = out[j][~outside[j]]
-        if inside_values.size == 0:
+        if outside[j].all():
             out[j] = values[j].max()
             continue
         # Nearest drawn pixel of every other pixel; DIST_LABEL_PIXEL numbers
         # the zero pixels 1, 2, ... in scan order.
-        _, nearest = cv2.distanceTransformWithLabels(outside[j].astype(np.uint8), cv2.DIST_L2, 5,
+        _, nearest = cv2.distanceTransformWithLabels(outside[j].view(np.uint8), cv2.DIST_L2, 5,
                                                      labelType=cv2.DIST_LABEL_PIXEL)
-        out[j][outside[j]] = inside_values[nearest[outside[j]] - 1]
+        _fill_from_nearest(out[j], outside[j].view(np.uint8), nearest)
     # Rasterised edge pixels may sit a fraction of a pixel outside their triangle.
     np.clip(out, min(0.0, values.min()), max(1.0, values.max()), out=out)
-    if step > 1:
-        out = np.stack([cv2.resize(m, (size, size), interpolation=cv2.INTER_LINEAR) for m in out])
-    return out
+    if step == 1:
+        return out
+    full = np.empty((n, size, size), np.float32)
+    for j in range(n):
+        cv2.resize(out[j], (size, size), dst=full[j], interpolation=cv2.INTER_LINEAR)
+    return full
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_from_nearest(out, outside, nearest):  # pragma: no cover - compiled
+    """out[v, u] = the value of drawn pixel number nearest[v, u] (1, 2, ...
+    in scan order) wherever outside[v, u]."""
+    h, w = out.shape
+    drawn = np.empty(h * w, np.float32)
+    count = 0
+    for v in range(h):
+        for u in range(w):
+            if not outside[v, u]:
+                drawn[count] = out[v, u]
+                count += 1
+    for v in range(h):
+        for u in range(w):
+            if outside[v, u]:
+                out[v, u] = drawn[nearest[v, u] - 1]
+
+
+@numba.njit(cache=True, nogil=True)
+def _evaluate_planes(table, labels, out):  # pragma: no cover - compiled
+    """out[j, v, u] = a*u + b*v + c with (a, b, c) = table[labels[j, v, u]]:
+    planes in grid px, like the points they were fitted to; float32, in
+    numpy's order of operations ((a*u + b*v) + c)."""
+    n, h, w = labels.shape
+    for j in range(n):
+        for v in range(h):
+            y = np.float32(v)
+            for u in range(w):
+                k = labels[j, v, u]
+                out[j, v, u] = table[k, 0] * np.float32(u) + table[k, 1] * y + table[k, 2]
 
 
 def index_map(maps: np.ndarray, covered: np.ndarray) -> np.ndarray:
@@ -223,13 +285,37 @@ def index_map(maps: np.ndarray, covered: np.ndarray) -> np.ndarray:
     covers a pixel, the argmax over all. Ties pick the lowest j. Returns
     (H, W) int64.
     """
-    # Adding 2 to covered maps ranks every covering image above every other.
-    score = maps + np.float32(2.0) * covered
-    best = score.max(axis=0)
-    index = np.zeros(best.shape, np.int64)
-    for j in range(len(score) - 1, -1, -1):  # descending: the lowest maximal j is written last
-        index[score[j] == best] = j
+    maps = np.ascontiguousarray(maps, np.float32)
+    index = np.empty(maps.shape[1:], np.int64)
+    _argmax_covering(maps, np.ascontiguousarray(covered, np.bool_).view(np.uint8), index)
     return index
+
+
+@numba.njit(cache=True, nogil=True)
+def _argmax_covering(maps, covered, index):  # pragma: no cover - compiled
+    """index = the first j maximising maps[j] + 2 * covered[j] (float32):
+    adding 2 to covered maps ranks every covering image above every other.
+    Row by row over one-dimensional views, with arithmetic and selects only
+    (covered as 0/1 bytes), so that it vectorises."""
+    n, h, w = maps.shape
+    two = np.float32(2.0)
+    best = np.empty(w, np.float32)
+    found = np.empty(w, np.int32)
+    for v in range(h):
+        first, first_covered = maps[0, v], covered[0, v]
+        for u in range(w):
+            best[u] = first[u] + two * np.float32(first_covered[u])
+            found[u] = 0
+        for j in range(1, n):
+            row, row_covered = maps[j, v], covered[j, v]
+            for u in range(w):
+                score = row[u] + two * np.float32(row_covered[u])
+                higher = score > best[u]
+                best[u] = score if higher else best[u]
+                found[u] = j if higher else found[u]
+        out = index[v]
+        for u in range(w):
+            out[u] = found[u]
 
 
 def compose_mosaic(images: np.ndarray, index: np.ndarray) -> np.ndarray:
@@ -241,5 +327,6 @@ def compose_mosaic(images: np.ndarray, index: np.ndarray) -> np.ndarray:
 
 
 def align_pose(pose: np.ndarray, transform: np.ndarray) -> np.ndarray:
-    """(14, 2) px of a pool pose under a (2, 3) similarity."""
-    return apply_affine(np.asarray(pose, np.float64), transform)
+    """(..., 14, 2) px of pool poses under (..., 2, 3) similarities (one per pose)."""
+    transform = np.asarray(transform, np.float64)
+    return np.asarray(pose, np.float64) @ np.swapaxes(transform[..., :2], -1, -2) + transform[..., None, :, 2]

@@ -115,20 +115,19 @@ def compose_image(index: PoolIndex, pose_2d: np.ndarray, size: int = CROP_SIZE,
         stored = [pool.images[int(pool.image_index[m])] for m in matches]
         affines = [mosaic.source_affine(t, im.shape[1], bool(pool.mirrored[m]))
                    for m, t, im in zip(matches, transforms, stored)]
-        covered = np.stack([mosaic.coverage_mask(im.shape, a, size) for im, a in zip(stored, affines)])
-        vertices, values = zip(*(
-            mosaic.map_vertices(pose_2d, mosaic.align_pose(pool.poses[m], t), pool.visible[m])
-            for m, t in zip(matches, transforms)))
-        maps = mosaic.probability_maps(np.stack(vertices), np.stack(values), size, MAP_STEP)
+        covered = mosaic.coverage_masks([im.shape for im in stored], affines, size)
+        aligned = mosaic.align_pose(np.asarray(pool.poses[matches], np.float64), transforms)
+        vertices, values = mosaic.map_vertices(pose_2d, aligned, pool.visible[matches])
+        maps = mosaic.probability_maps(vertices, values, size, MAP_STEP)
         index_map = mosaic.index_map(maps, covered)
         radius = blending.window_radius(blending.skeleton_distance(pose_2d, size))
     with _timed(timings, "warp", clock):
         # Blending reads image j only where a window meets index == j: warp just that box.
         warped = np.zeros((NUM_JOINTS, size, size, 3), np.uint8)
-        margin = int(radius.max())
-        for j in np.flatnonzero(np.bincount(index_map.ravel(), minlength=NUM_JOINTS)):
-            x0, y0, x1, y1 = box = blending.window_support(index_map == j, margin)
-            warped[j, y0:y1, x0:x1] = mosaic.warp_entry(stored[j], affines[j], size, box)
+        for j, box in enumerate(blending.window_supports(index_map, NUM_JOINTS, int(radius.max()))):
+            if box is not None:
+                x0, y0, x1, y1 = box
+                warped[j, y0:y1, x0:x1] = mosaic.warp_entry(stored[j], affines[j], size, box)
     with _timed(timings, "blend", clock):
         image = blending.blend_images(warped, index_map, radius)
     return Composite(image=image, warped=warped, index=index_map, matches=matches, costs=costs)
