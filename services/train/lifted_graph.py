@@ -41,11 +41,11 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from services.common.cli import source_arg
 from services.common.onnx_model import load_model_card
 from services.train.card import build_card
 from services.train.checkpoint import graph_from_checkpoint, load_checkpoint, save_atomic, weights_only
 from services.train.export import check_parity, export_onnx
-from services.common.cli import source_arg
 from services.train.lifting import (RETARGET_SEGMENTS, LiftNet, fit_projection, lift, posterior_mean_top1,
                                     retarget_bones)
 from services.train.lifting_eval import library_segment_lengths
