@@ -73,11 +73,13 @@ def stalled(base: str, redis_proc) -> list[tuple[str, str]]:
     redis_proc.send_signal(signal.SIGSTOP)
     try:
         r, post_s = timed(lambda: httpx.post(f"{base}/synthesize", json={**SPEC, "output": "hang1"}, timeout=60))
-        with ThreadPoolExecutor(60) as pool:
-            gets = [pool.submit(timed, lambda: httpx.get(f"{base}/synthesize/{'0' * 32}", timeout=60))
-                    for _ in range(60)]
+        # Clients made beforehand: the time is the server's, not the client's own connection set-up.
+        with (ThreadPoolExecutor(60) as pool, httpx.Client(timeout=60, limits=httpx.Limits(max_connections=100)) as
+              flood, httpx.Client(timeout=60) as probe):
+            probe.get(f"{base}/healthz")
+            gets = [pool.submit(timed, lambda: flood.get(f"{base}/synthesize/{'0' * 32}")) for _ in range(60)]
             time.sleep(0.5)
-            h, health_s = timed(lambda: httpx.get(f"{base}/healthz", timeout=60))
+            h, health_s = timed(lambda: probe.get(f"{base}/healthz"))
             answers = [g.result() for g in gets]
     finally:
         redis_proc.send_signal(signal.SIGCONT)

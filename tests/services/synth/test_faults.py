@@ -62,13 +62,15 @@ def test_healthz_answers_at_once_while_redis_is_stalled(stalled_api):
     base, _, procs = stalled_api
     procs[-1].send_signal(signal.SIGSTOP)
     try:
-        with ThreadPoolExecutor(60) as pool:
-            gets = [pool.submit(timed, lambda: httpx.get(f"{base}/synthesize/{'0' * 32}", timeout=60))
-                    for _ in range(60)]
+        # Clients made beforehand: the time is the server's, not the test's own connection set-up.
+        with (ThreadPoolExecutor(60) as pool, httpx.Client(timeout=60, limits=httpx.Limits(max_connections=100)) as
+              flood, httpx.Client(timeout=30) as probe):
+            probe.get(f"{base}/healthz")
+            gets = [pool.submit(timed, lambda: flood.get(f"{base}/synthesize/{'0' * 32}")) for _ in range(60)]
             time.sleep(0.5)  # the GETs now hold the server's thread pool
-            health, seconds = timed(lambda: httpx.get(f"{base}/healthz", timeout=30))
+            health, seconds = timed(lambda: probe.get(f"{base}/healthz"))
             assert health.status_code == 200 and seconds < 2
-            head = httpx.head(f"{base}/healthz", timeout=30)
+            head = probe.head(f"{base}/healthz")
             assert head.status_code == 200
             answers = [g.result() for g in gets]
     finally:
