@@ -65,7 +65,7 @@ def install_table(counts, symbols, table, fast):  # pragma: no cover - compiled
         code <<= 1
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def _fill(data, pos, buf, nbits):  # pragma: no cover - compiled
     """Read bytes into the bit buffer up to 56 bits or the next marker: (pos, buf, nbits)."""
     n = len(data)
@@ -81,7 +81,7 @@ def _fill(data, pos, buf, nbits):  # pragma: no cover - compiled
     return pos, buf, nbits
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def _symbol(buf, nbits, t, tables, fast, values):  # pragma: no cover - compiled
     """(symbol, bits it used) of the next code of table ``t`` in the buffer; symbol -1 when the bits run out first or
     no code of 16 bits or less matches."""
