@@ -54,7 +54,7 @@ import numpy as np
 
 from shared.camera import CROP_SIZE, apply_affine, box_to_crop_affine, crop_to_box
 from shared.errors import ImageDecodeError
-from shared.jpeg_scan import scan_completeness
+from shared.jpeg_scan import EOI, SOF_MARKERS, SOS, STANDALONE_MARKERS, scan_completeness
 
 REASONS = ("unsupported_type", "empty", "undecodable", "truncated", "too_small", "too_many_pixels")
 
@@ -67,11 +67,6 @@ GENERIC_TYPES = ("", "application/octet-stream")
 #: Magic bytes of image formats that are recognised only to be refused.
 _OTHER_MAGIC = ((b"GIF87a", "gif"), (b"GIF89a", "gif"), (b"BM", "bmp"), (b"II*\x00", "tiff"),
                 (b"MM\x00*", "tiff"))
-# JPEG start-of-frame markers: C0-CF except DHT (C4), JPG (C8) and DAC (CC).
-_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
-# Markers without a length field: TEM and the restart markers.
-_JPEG_STANDALONE = frozenset({0x01, *range(0xD0, 0xD8)})
-_JPEG_EOI, _JPEG_SOS = 0xD9, 0xDA
 
 
 def sniff_image_format(data: bytes) -> str | None:
@@ -158,10 +153,10 @@ def jpeg_segments(data: bytes) -> Iterator[tuple[int, int, int]]:
         if marker == 0xFF:  # fill byte before a marker
             i += 1
             continue
-        if marker in _JPEG_STANDALONE:
+        if marker in STANDALONE_MARKERS:
             i += 2
             continue
-        if marker in (_JPEG_EOI, _JPEG_SOS):
+        if marker in (EOI, SOS):
             yield marker, i, 0
             return
         if i + 4 > n:
@@ -176,9 +171,9 @@ def jpeg_segments(data: bytes) -> Iterator[tuple[int, int, int]]:
 def _jpeg_frame(data: bytes) -> tuple[int, int, int]:
     """(width, height, offset of the SOF marker) of JPEG data."""
     for marker, i, _ in jpeg_segments(data):
-        if marker in (_JPEG_EOI, _JPEG_SOS):
+        if marker in (EOI, SOS):
             raise ImageDecodeError("JPEG has no frame header before its scan", reason="undecodable")
-        if marker in _JPEG_SOF:
+        if marker in SOF_MARKERS:
             if i + 9 > len(data):
                 break
             height = int.from_bytes(data[i + 5:i + 7], "big")

@@ -25,10 +25,14 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+#: JPEG start-of-frame markers: C0-CF except DHT (C4), JPG (C8) and DAC (CC).
+SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 #: Frame types walked here: baseline and extended sequential Huffman.
 SEQUENTIAL_SOF = (0xC0, 0xC1)
-_DHT, _SOS, _DRI, _EOI = 0xC4, 0xDA, 0xDD, 0xD9
-_STANDALONE = frozenset({0x01, *range(0xD0, 0xD8)})
+#: Markers without a length field: TEM and the restart markers.
+STANDALONE_MARKERS = frozenset({0x01, *range(0xD0, 0xD8)})
+EOI, SOS = 0xD9, 0xDA
+_DHT, _DRI = 0xC4, 0xDD
 #: Bytes after FF that do not end a scan's data: a stuffed zero and the restart markers.
 _IN_SCAN = frozenset({0x00, *range(0xD0, 0xD8)})
 
@@ -144,15 +148,15 @@ def _segments(data: bytes):
         if data[i] != 0xFF:
             return
         marker = data[i + 1]
-        if marker == 0xFF or marker in _STANDALONE:
+        if marker == 0xFF or marker in STANDALONE_MARKERS:
             i += 1 if marker == 0xFF else 2
             continue
-        if marker == _EOI or i + 4 > n:
+        if marker == EOI or i + 4 > n:
             return
         length = int.from_bytes(data[i + 2:i + 4], "big")
         yield marker, i + 4, length - 2
         i += 2 + length
-        while marker == _SOS and i + 1 < n and not (data[i] == 0xFF and data[i + 1] not in _IN_SCAN):
+        while marker == SOS and i + 1 < n and not (data[i] == 0xFF and data[i + 1] not in _IN_SCAN):
             i = data.find(b"\xff", i + 1)
             i = n if i < 0 else i
 
@@ -202,13 +206,13 @@ def scan_completeness(data: bytes) -> tuple[int, int] | None:
         payload = data[at:at + length]
         if marker in SEQUENTIAL_SOF:
             frame = _frame(payload)
-        elif 0xC0 <= marker <= 0xCF and marker not in (_DHT, 0xC8, 0xCC):
+        elif marker in SOF_MARKERS:
             return None  # progressive, lossless or arithmetic: not walked
         elif marker == _DHT:
             _read_tables(payload, tables, fast, values)
         elif marker == _DRI:
             interval = int.from_bytes(payload[:2], "big")
-        elif marker == _SOS and frame is not None:
+        elif marker == SOS and frame is not None:
             dc_of, ac_of, mcus = _scan_layout(payload, *frame)
             done, _ = _walk(arr, at + length, tables, fast, values, dc_of, ac_of, mcus, interval)
             coded, promised = coded + done, promised + mcus
