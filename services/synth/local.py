@@ -26,9 +26,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
-from services.common.cli import source_arg
+from services.common.cli import progress_bar, source_arg
 from shared.errors import PoseError
 from shared.matching import PoolIndex, build_index
 from shared.mocap import build_library
@@ -90,7 +89,7 @@ def synthesize_chunks(library, index: PoolIndex, args: argparse.Namespace, chunk
                       position: int = 0) -> None:
     """Write the shards of the given chunks (each atomically, one after the other)."""
     images = sum(stop - start for start, stop in (chunk_range(c, args.shard_size, total) for c in chunks))
-    with tqdm(total=images, unit="img", desc=f"synthesis[{position}]", position=position) as progress:
+    with progress_bar(total=images, unit="img", desc=f"synthesis[{position}]", position=position) as progress:
         for chunk in chunks:
             start, stop = chunk_range(chunk, args.shard_size, total)
             write_shard(args.out / shard_name(chunk), library, index, args.seed, args.num_poses,

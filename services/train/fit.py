@@ -47,8 +47,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
-from tqdm import tqdm
 
+from services.common.cli import progress_bar
 from services.train.augment import Augment, draw_rolls
 from services.train.checkpoint import (CHECKPOINT_FORMAT, CHECKPOINT_NAME, describe_manifests, grown_parts,
                                        init_weights, load_checkpoint, load_init, log_until, save_atomic)
@@ -361,7 +361,7 @@ def train_until_done(run: Run, stages: Stages, stop: list[int]) -> None:
     """Epoch after epoch until max_steps or a stop request; resumes mid-epoch where the run stopped."""
     s = run.settings
     stages.meter = Meter()
-    bar = tqdm(total=s.max_steps, initial=run.step, desc="fit", unit="step", disable=not run.is_main,
+    bar = progress_bar(total=s.max_steps, initial=run.step, desc="fit", unit="step", disable=not run.is_main,
                dynamic_ncols=True)
     while run.step < s.max_steps and not stop:
         stages.train_stream.set_epoch(run.epoch, run.batch_in_epoch, s.batch_size)
