@@ -45,12 +45,14 @@ def mpjpe(pred: np.ndarray, gt: np.ndarray, joints: Sequence[int] = EVAL_JOINTS)
     return joint_distances(pred, gt)[..., list(joints)].mean(axis=-1)
 
 
-def procrustes_align(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
-    """Align each predicted point set to its ground truth by a similarity transform.
+def procrustes_fit(pred: np.ndarray, gt: np.ndarray, with_scale: bool = True
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The similarity (or, without ``with_scale``, rigid) transform that best maps each predicted point set
+    onto its ground truth (Umeyama 1991).
 
-    pred, gt: (..., J, 3). Returns pred (..., J, 3) after the scale s, rotation
-    R (a proper rotation, det = +1) and translation t that minimise
-    sum_j |s R pred_j + t - gt_j|^2 (Umeyama 1991).
+    pred, gt: (..., J, 3). Returns (scale (...), rot (..., 3, 3) a proper rotation (det = +1), mu_pred
+    (..., 1, 3), mu_gt (..., 1, 3)): ``scale * (pred - mu_pred) @ rot.T + mu_gt`` minimises
+    sum_j |s R pred_j + t - gt_j|^2, with s fixed at 1 without ``with_scale``.
     """
     pred = np.asarray(pred, np.float64)
     gt = np.asarray(gt, np.float64)
@@ -67,9 +69,22 @@ def procrustes_align(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     fix = np.ones(s.shape)
     fix[..., -1] = d
     rot = v @ (fix[..., :, None] * np.swapaxes(u, -1, -2))
+    if not with_scale:
+        return np.ones(s.shape[:-1]), rot, mu_p, mu_g
     var_p = (p ** 2).sum(axis=(-2, -1))
-    scale = (s * fix).sum(axis=-1) / np.where(var_p > 0, var_p, 1.0)
-    aligned = scale[..., None, None] * (p @ np.swapaxes(rot, -1, -2))
+    return (s * fix).sum(axis=-1) / np.where(var_p > 0, var_p, 1.0), rot, mu_p, mu_g
+
+
+def procrustes_align(pred: np.ndarray, gt: np.ndarray, with_scale: bool = True) -> np.ndarray:
+    """Align each predicted point set to its ground truth by a similarity transform (``procrustes_fit``;
+    a rigid one, rotation and translation, without ``with_scale``).
+
+    pred, gt: (..., J, 3). Returns pred (..., J, 3) after the scale s, rotation
+    R (a proper rotation, det = +1) and translation t that minimise
+    sum_j |s R pred_j + t - gt_j|^2.
+    """
+    scale, rot, mu_p, mu_g = procrustes_fit(pred, gt, with_scale)
+    aligned = scale[..., None, None] * ((np.asarray(pred, np.float64) - mu_p) @ np.swapaxes(rot, -1, -2))
     return aligned + mu_g
 
 

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from shared.errors import ShapeError
-from shared.metrics import procrustes_align
+from shared.metrics import procrustes_align, procrustes_fit
 from shared.skeleton import JOINT_GROUPS, JOINT_INDEX, NUM_JOINTS
 
 #: Every joint: the 3D errors are averaged over the 14.
@@ -120,6 +120,41 @@ def segment_lengths(poses: np.ndarray) -> dict[str, np.ndarray]:
 def median_segment_lengths(poses: np.ndarray) -> dict[str, float]:
     """The median length of each segment over poses (N, 14, 3) mm and the segment's sides -> {name: mm}."""
     return {name: float(np.median(lengths)) for name, lengths in segment_lengths(poses).items()}
+
+
+#: The camera axes a global rotation is split along (``rotation_angles``): the image's vertical axis (y),
+#: its horizontal axis (x) and the optical axis (z).
+ROTATION_AXES: tuple[str, ...] = ("yaw", "pitch", "roll")
+
+
+def rotation_angles(rot: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) proper rotations in the camera frame -> (..., 4) degrees: (yaw, pitch, roll) with
+    R = Ry(yaw) Rx(pitch) Rz(roll) (pitch in [-90, 90]), then the whole angle of R (0 to 180)."""
+    rot = np.asarray(rot, np.float64)
+    yaw = np.arctan2(rot[..., 0, 2], rot[..., 2, 2])
+    pitch = np.arcsin(np.clip(-rot[..., 1, 2], -1.0, 1.0))
+    roll = np.arctan2(rot[..., 1, 0], rot[..., 1, 1])
+    whole = np.arccos(np.clip((np.trace(rot, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0))
+    return np.degrees(np.stack([yaw, pitch, roll, whole], axis=-1))
+
+
+def global_rotation(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
+    """How far answers are turned from the truth as a whole, and the error that is left without that.
+
+    pred, gt: (N, 14, 3) mm. Each answer is fitted to its truth by the rigid
+    transform of least squares (rotation and translation, no scale:
+    ``metrics.procrustes_fit``). Returns {"mpjpe_rigid": the mean joint error
+    after that fit (mm), then for each of ``ROTATION_AXES`` and "whole" the
+    median of the fitted rotation's absolute angle (degrees,
+    ``rotation_angles``)}. The pelvis-centred MPJPE less "mpjpe_rigid" is what
+    the answers' orientation costs.
+    """
+    pred, gt = _check_hypotheses(np.asarray(pred)[:, None], gt)
+    pred = pred[:, 0]
+    _, rot, _, _ = procrustes_fit(pred, gt, with_scale=False)
+    rigid = np.linalg.norm(procrustes_align(pred, gt, with_scale=False) - gt, axis=-1).mean()
+    angles = np.median(np.abs(rotation_angles(rot)), axis=0)
+    return {"mpjpe_rigid": float(rigid), **{k: float(v) for k, v in zip((*ROTATION_AXES, "whole"), angles)}}
 
 
 def paired_comparison(errors: np.ndarray, baseline: np.ndarray) -> dict[str, float]:

@@ -5,8 +5,10 @@ never saw, pasted from photos that training never saw; its labels carry the
 exact 3D pose. Every answer is scored by ``shared.pose3d`` over the 14 joints:
 PA-MPJPE, MPJPE pelvis-centred and MPJPE as answered (torso-centred), each for
 the top-1 hypothesis, the best of 5 and the best of all k, with the joint
-groups, the mean error by rank and the median segment lengths; and the top-1
-2D error (px in the 220 box, over the 13 evaluated joints).
+groups, the mean error by rank and the median segment lengths; the top-1's
+global rotation against the truth and its error without it
+(``pose3d.global_rotation``); and the top-1 2D error (px in the 220 box, over
+the 13 evaluated joints).
 
 Baselines, scored the same way (one hypothesis each, the same for every image):
 - ``upright-mean-pose``: the mean of the training MoCap library
@@ -38,7 +40,8 @@ from shared.errors import DataSourceError, InvalidInputError
 from shared.metrics import mean_visible_error, pa_mpjpe, pose_2d_error
 from shared.mocap import build_library, source_prefix
 from shared.modelcard import WEIGHTS_NAME
-from shared.pose3d import ALIGNMENTS, paired_comparison, per_sample_errors, summarise_hypotheses
+from shared.pose3d import (ALIGNMENTS, ROTATION_AXES, global_rotation, paired_comparison, per_sample_errors,
+                           summarise_hypotheses)
 from shared.shards import decode_jpeg, iter_shard, list_shards, write_json_atomic
 from shared.skeleton import NUM_JOINTS
 from shared.sources import base_id
@@ -134,7 +137,8 @@ def score_answers(answers: dict[str, tuple[np.ndarray, np.ndarray]], truth: Held
     answers: {name: (poses_3d (N, T, 14, 3) mm, poses_2d (N, T, 14, 2) px)}.
     Returns {"results": {name: ``summarise_hypotheses`` + "pose_2d_px" (top-1,
     13 joints), "pa_mpjpe_13_top1" (the top-1 PA-MPJPE over the paper's 13
-    joints, aligned on them) and "per_sample_top1" ({alignment: N floats})}, "paired": {name:
+    joints, aligned on them), "rotation_top1" (``global_rotation``) and
+    "per_sample_top1" ({alignment: N floats})}, "paired": {name:
     {alignment: ``paired_comparison`` against reference}} (when reference is
     among the answers)}.
     """
@@ -144,6 +148,7 @@ def score_answers(answers: dict[str, tuple[np.ndarray, np.ndarray]], truth: Held
         summary = summarise_hypotheses(p3, truth.pose_3d, ks=BEST_OF)
         summary["pose_2d_px"] = mean_visible_error(pose_2d_error(p2[:, 0], truth.pose_2d, visible))
         summary["pa_mpjpe_13_top1"] = float(pa_mpjpe(p3[:, 0], truth.pose_3d).mean())
+        summary["rotation_top1"] = global_rotation(p3[:, 0], truth.pose_3d)
         top1[name] = per_sample_errors(p3, truth.pose_3d)
         summary["per_sample_top1"] = {a: [round(float(v), 3) for v in e] for a, e in top1[name].items()}
         results[name] = summary
@@ -270,6 +275,12 @@ def format_heldout_table(report: dict) -> str:
         lines.append(f"{name:<{name_w}}{s['k']:>4} |{cells}|{_cell(s['pose_2d_px'])}")
     lines.append("top-1 PA-MPJPE over the 13 joints of the paper (all but the neck): " + "; ".join(
         f"{name} {s['pa_mpjpe_13_top1']:.1f}" for name, s in results.items()))
+    lines.append("top-1 turned from the truth (the rigid fit: median |angle| in degrees about the image's vertical "
+                 "axis, its horizontal axis, the optical axis, and whole), and the MPJPE left after that fit:")
+    for name, s in results.items():
+        r = s["rotation_top1"]
+        lines.append(f"  {name}: " + ", ".join(f"{a} {r[a]:.1f}" for a in (*ROTATION_AXES, "whole"))
+                     + f"; MPJPE rigidly aligned {r['mpjpe_rigid']:.1f}")
     for name, by in report["paired"].items():
         lines.append(f"{name} against {report['reference']}, top-1 sample by sample (negative: better): " + "; ".join(
             f"{a} {p['mean_difference']:+.1f} ± {p['standard_error']:.1f} mm, wins {100 * p['share_won']:.1f} %"

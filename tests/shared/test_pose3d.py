@@ -9,9 +9,9 @@ from scipy.spatial.transform import Rotation
 
 from shared.errors import ShapeError
 from shared.metrics import procrustes_align
-from shared.pose3d import (ALIGNMENTS, GROUPS_3D, SEGMENTS, best_of, error_by_rank, group_means, joint_errors_3d,
-                           median_segment_lengths, paired_comparison, pelvis_centred, per_sample_errors,
-                           segment_lengths, summarise_hypotheses)
+from shared.pose3d import (ALIGNMENTS, GROUPS_3D, SEGMENTS, best_of, error_by_rank, global_rotation, group_means,
+                           joint_errors_3d, median_segment_lengths, paired_comparison, pelvis_centred,
+                           per_sample_errors, rotation_angles, segment_lengths, summarise_hypotheses)
 from shared.skeleton import JOINT_INDEX, NUM_JOINTS, torso_centre
 
 
@@ -26,6 +26,35 @@ def test_a_pose_against_itself_is_zero_under_every_alignment():
     for name, errors in joint_errors_3d(gt[:, None], gt).items():
         assert errors.shape == (4, 1, NUM_JOINTS)
         assert np.abs(errors).max() < 1e-6, name
+
+
+def axis_rotation(axis: str, deg: float) -> np.ndarray:
+    """The 3x3 rotation by ``deg`` degrees about the camera's x, y or z axis, written out."""
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return {"x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]),
+            "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
+            "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])}[axis]
+
+
+def test_rotation_angles_recover_yaw_pitch_roll_and_the_whole_angle():
+    rot = axis_rotation("y", 25.0) @ axis_rotation("x", -10.0) @ axis_rotation("z", 5.0)
+    assert np.allclose(rotation_angles(rot)[:3], [25.0, -10.0, 5.0])
+    assert np.allclose(rotation_angles(np.stack([axis_rotation("x", 40.0), np.eye(3)])),
+                       [[0.0, 40.0, 0.0, 40.0], [0.0, 0.0, 0.0, 0.0]], atol=1e-9)
+
+
+def test_global_rotation_of_turned_and_of_scaled_copies():
+    gt = random_poses(3, seed=4)
+    # Turned 30 degrees about the image's vertical axis and moved: nothing is left after the rigid fit.
+    turned = gt @ axis_rotation("y", 30.0).T + np.array([50.0, 0.0, -80.0])
+    got = global_rotation(turned, gt)
+    assert got["mpjpe_rigid"] < 1e-6
+    assert np.allclose([got["yaw"], got["pitch"], got["roll"], got["whole"]], [30.0, 0.0, 0.0, 30.0], atol=1e-6)
+    # Twice the size about its centroid: no turn, and each joint stays off by its own distance from the centroid.
+    centred = gt - gt.mean(axis=1, keepdims=True)
+    got = global_rotation(2.0 * centred, centred)
+    assert got["whole"] < 1e-6
+    assert got["mpjpe_rigid"] == pytest.approx(np.linalg.norm(centred, axis=-1).mean())
 
 
 def test_a_scaled_rotated_translated_copy_has_zero_pa_but_not_zero_mpjpe():

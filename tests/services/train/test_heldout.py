@@ -10,8 +10,8 @@ from scipy.spatial.transform import Rotation
 
 from services.synth.local import main as synth_main
 from services.train.__main__ import main as train_main
-from services.train.heldout import (REFERENCE, TRAINING_MEAN, check_held_out, fixed_answers, library_poses,
-                                    read_heldout_labels, score_answers, upright_pose)
+from services.train.heldout import (REFERENCE, TRAINING_MEAN, check_held_out, fixed_answers, format_heldout_table,
+                                    library_poses, read_heldout_labels, score_answers, upright_pose)
 from shared.errors import InvalidInputError
 from shared.metrics import pa_mpjpe
 from shared.pose3d import ALIGNMENTS
@@ -51,6 +51,12 @@ def test_known_answers_a_pose_itself_a_similar_copy_and_a_shift(tiny):
     assert r["copy"]["pa_mpjpe_13_top1"] == pytest.approx(0.0, abs=1e-4)
     assert r["shifted"]["mpjpe_pelvis"]["top1"]["all"] == pytest.approx(0.0, abs=1e-6)
     assert r["shifted"]["pose_2d_px"] == pytest.approx(np.sqrt(2.0)) and r["self"]["pose_2d_px"] == 0.0
+    # The global rotation: none for the pose itself and its shift, the copy's own for the copy.
+    assert max(r["self"]["rotation_top1"].values()) == pytest.approx(0.0, abs=1e-4)
+    assert r["shifted"]["rotation_top1"]["mpjpe_rigid"] == pytest.approx(0.0, abs=1e-6)
+    assert r["copy"]["rotation_top1"]["whole"] == pytest.approx(np.degrees(Rotation.from_matrix(rot).magnitude()))
+    assert r["copy"]["rotation_top1"]["mpjpe_rigid"] > 10
+    assert "MPJPE rigidly aligned" in format_heldout_table(report)
     paired = report["paired"]["shifted"]
     assert paired["mpjpe_torso"]["mean_difference"] == pytest.approx(10.0)
     assert paired["mpjpe_torso"]["standard_error"] == pytest.approx(0.0, abs=1e-9)
