@@ -2,7 +2,8 @@
 
 ``extend`` trains the shipped model further from its weights.pt and ships the outcome in its place when it
 does better on the held-out photos; ``reexport`` exports the shipped weights again as the config now serves
-them (``flip_test``, ``test_zoom``).
+them (``flip_test``, ``test_zoom``, ``quantize``). Either keeps of the old card what still holds of the
+new graph (``keep_from_old_card``).
 """
 
 from __future__ import annotations
@@ -12,11 +13,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from shared.modelcard import CARD_NAME, WEIGHTS_NAME
+from shared.shards import write_json_atomic
 from services.train.checkpoint import CHECKPOINT_NAME, checkpoint_parts, load_checkpoint
+from services.train.lifted_graph import HELDOUT_3D_KEY
 
 from recipes.default.context import Recipe, repo_commit
-from recipes.default.stages import (average, eval_real, export, fit_run, lift_photos, real_errors, set_reproduce,
-                                    shipped_lifting, synth)
+from recipes.default.stages import (average, eval_real, export, fit_run, lift_photos, real_errors, serve_int8,
+                                    set_reproduce, shipped_lifting, synth)
 
 #: The card's ``reproduce`` line of each ``extend`` step starts with this.
 EXTEND_COMMAND = "python -m recipes.default.recipe extend"
@@ -120,7 +123,8 @@ def extend_step(recipe: Recipe, reseed: int = 0) -> dict:
     alone = {"run_alone": real_errors(plan.base / "eval-run.json")["top1"]} if plan.average_with_start else {}
     print(f"extend: held-out top-1 {before:.2f} -> {after:.2f} px"
           + (f" (averaged with the start; the run alone: {alone['run_alone']:.2f} px); " if alone else "; ")
-          + ("shipped to models/default" if shipped else f"not shipped (not better by over {plan.min_gain_px} px)"))
+          + (f"shipped to {recipe.model_dir}" if shipped
+             else f"not shipped (not better by over {plan.min_gain_px} px)"))
     return {"from": before, "to": after, "shipped": shipped, **alone}
 
 
@@ -154,19 +158,47 @@ def evaluates_last_checkpoint(base: Path, averaged: bool = False) -> bool:
 
 
 def ship(recipe: Recipe, checkpoint: Path, evaluation: Path, card: dict, command: str, commit: str) -> None:
-    """Export ``checkpoint`` to the model folder with its weights and the metrics of ``evaluation``, its
-    card's ``reproduce`` the shipped ``card``'s plus ``command`` (the step that made it, at ``commit``)."""
+    """Export ``checkpoint`` to the model folder with its weights and the metrics of ``evaluation``, served
+    int8 with config ``quantize`` (``serve_int8``), its card's ``reproduce`` the shipped ``card``'s plus
+    ``command`` (the step that made it, at ``commit``)."""
     export(recipe, checkpoint, recipe.model_dir, card["id"], evaluation, weights=True,
            lifting=shipped_lifting(recipe.model_dir))
+    serve_int8(recipe, recipe.model_dir)
+    keep_from_old_card(recipe.model_dir, card)
     set_reproduce(recipe.model_dir, [*card["training"]["reproduce"],
                                      f"{command}  # from version {card['version']}, at commit {commit}"])
+
+
+def keep_from_old_card(model_dir: Path, old_card: dict) -> list[str]:
+    """What the old card says of the shipped model that still holds, kept in the new card of ``model_dir``:
+    how its lifting network was made (training ``lifting``) when the lifter is the same (lifting
+    ``weights_sha256``), and its held-out-subject 3D figures (metrics ``HELDOUT_3D_KEY``) when the graph is
+    the same byte for byte (``onnx_sha256``). Figures of another graph are left out, and the step says so.
+    Returns the entries kept ("training.lifting", "metrics.<key>")."""
+    card_path = model_dir / CARD_NAME
+    new, kept = json.loads(card_path.read_text()), []
+    made = old_card.get("training", {}).get("lifting")
+    same_lifter = (new.get("lifting") or {}).get("weights_sha256") == (old_card.get("lifting") or {}).get(
+        "weights_sha256", "")
+    if made is not None and same_lifter:
+        new["training"]["lifting"] = made
+        kept.append("training.lifting")
+    figures = old_card.get("metrics", {}).get(HELDOUT_3D_KEY)
+    if figures is not None and new["onnx_sha256"] == old_card["onnx_sha256"]:
+        new["metrics"][HELDOUT_3D_KEY] = figures
+        kept.append(f"metrics.{HELDOUT_3D_KEY}")
+    elif figures is not None:
+        print(f"the card's {HELDOUT_3D_KEY} figures are not carried over to the new graph: measure it with "
+              "`python -m recipes.default.recipe heldout3d`", flush=True)
+    write_json_atomic(card_path, new)
+    return kept
 
 
 def reexport_step(recipe: Recipe) -> dict:
     """The shipped weights exported again under the config's serving options, in place of the old graph.
 
-    What a graph adds to its weights at serving time (config ``flip_test``, ``test_zoom``) may change while
-    the weights stay: this exports models/default/weights.pt as the config now says into
+    What a graph adds to its weights at serving time (config ``flip_test``, ``test_zoom``, ``quantize``) may
+    change while the weights stay: this exports models/default/weights.pt as the config now says into
     ROOT/reexport-VERSION/model (VERSION: the old graph's), measures it on the held-out photos with the mean
     pose beside it, and ships it with those metrics whatever the figure (the previous graph stays in the
     repository's history), so that the next ``extend`` compares its outcome with the weights as the config
@@ -179,5 +211,5 @@ def reexport_step(recipe: Recipe) -> dict:
     eval_real(recipe, base / "model", base / "eval.json", baseline=True)  # the mean pose: from its weights.pt
     ship(recipe, weights, base / "eval.json", card, REEXPORT_COMMAND, commit)
     before, after = card["metrics"][key]["pose_2d_px"]["top1"]["all"], real_errors(base / "eval.json", key)["top1"]
-    print(f"reexport: held-out top-1 {before:.2f} -> {after:.2f} px; shipped to models/default")
+    print(f"reexport: held-out top-1 {before:.2f} -> {after:.2f} px; shipped to {recipe.model_dir}")
     return {"from": before, "to": after}

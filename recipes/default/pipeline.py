@@ -21,7 +21,7 @@ from services.train.export import export_model
 
 from recipes.default.context import Recipe
 from recipes.default.stages import (eval_real, eval_synthetic, export, fit_run, lift_photos, real_errors,
-                                    set_reproduce, synth)
+                                    serve_int8, set_reproduce, synth)
 
 #: The commands that make the default model from a fresh checkout (the card's ``reproduce``).
 REPRODUCE = ["python -m scripts.make_sample_data  # the 500 held-out validation ids",
@@ -76,8 +76,10 @@ def export_run(recipe: Recipe, out: Path, run_name: str, refine: bool = True, we
 
 
 def export_step(recipe: Recipe) -> None:
-    """The run of config ``ship`` to the model folder, with its torch weights (weights.pt)."""
+    """The run of config ``ship`` to the model folder, with its torch weights (weights.pt), served int8
+    with config ``quantize`` (``serve_int8``)."""
     export_run(recipe, recipe.model_dir, recipe.cfg["ship"], weights=True)
+    serve_int8(recipe, recipe.model_dir)
 
 
 def eval_step(recipe: Recipe) -> None:

@@ -26,6 +26,8 @@ from services.train.lifted_graph import LIFTER_NAME, export_lifted
 from services.train.lifting import RETARGET_SEGMENTS
 from services.train.fit import fit
 from services.train.lift import lift
+from services.train.quantize import calibration_crops, quantize_model
+from shared.sources import read_id_list
 
 from recipes.default.context import Recipe
 
@@ -150,6 +152,22 @@ def real_errors(path: Path, key: str | None = None) -> dict[str, float]:
     results = json.loads(path.read_text())["results"]
     (result,) = results.values() if key is None else [results[key]]
     return {which: groups["all"] for which, groups in result["pose_2d_px"].items()}
+
+
+def serve_int8(recipe: Recipe, model_dir: Path) -> dict | None:
+    """With config ``quantize`` ({"count", "seed", "method"} of ``services.train quantize``), the model
+    folder's graph replaced by its int8 copy, calibrated on crops of the photos of config ``eval_lsp`` less
+    the held-out ones; returns the new card (None without the config). The card's metrics stay the float
+    graph's, as its ``derived`` entry says."""
+    q = recipe.cfg.get("quantize")
+    if not q:
+        return None
+    crops = calibration_crops(recipe.held_out_lsp, q.get("count", 200), q.get("seed", 0),
+                              exclude_ids=set(read_id_list(recipe.held_out_ids)))
+    card = quantize_model(model_dir, model_dir, crops, method=q.get("method", "minmax"))
+    print(f"quantize: {model_dir} served int8 (version {card['version']}, from {card['derived']['from_version']})",
+          flush=True)
+    return card
 
 
 def set_reproduce(model: Path, commands: list[str]) -> None:

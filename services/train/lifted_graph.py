@@ -54,6 +54,8 @@ from shared.modelcard import CARD_NAME, MAX_TOP_K, ONNX_NAME, WEIGHTS_NAME
 from shared.shards import sha256_file, write_json_atomic
 
 LIFTER_NAME = "lifter.pt"
+#: The card's metrics entry of the held-out-subject 3D figures (``--metrics-3d``).
+HELDOUT_3D_KEY = "heldout_subject_3d"
 
 
 class LiftedGraph(nn.Module):
@@ -166,7 +168,7 @@ def card_metrics(metrics_from: Path | None, metrics_3d: Path | None) -> dict | N
         return None
     metrics = dict(load_model_card(metrics_from)["metrics"]) if metrics_from is not None else {}
     if metrics_3d is not None:
-        metrics["heldout_subject_3d"] = json.loads(Path(metrics_3d).read_text())
+        metrics[HELDOUT_3D_KEY] = json.loads(Path(metrics_3d).read_text())
     return metrics
 
 

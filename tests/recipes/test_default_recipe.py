@@ -15,17 +15,17 @@ import torch
 
 from recipes.default import recipe
 from recipes.default.context import CONFIG, REPO, load_recipe, repo_commit
-from recipes.default.extend import EXTEND_COMMAND, evaluates_last_checkpoint, extend_base
+from recipes.default.extend import EXTEND_COMMAND, evaluates_last_checkpoint, extend_base, keep_from_old_card
 from recipes.default.pipeline import REPRODUCE, RUNS, short_budget
 from recipes.default.stages import STOPPED_EXIT, fit_run, set_reproduce
 from services.train import fit as fit_module
 from services.train.config import Settings
 from services.train.fit import load_checkpoint
 from services.common.onnx_model import load_model_card
-from services.train.lifted_graph import LIFTER_NAME, export_lifted
+from services.train.lifted_graph import HELDOUT_3D_KEY, LIFTER_NAME, export_lifted
 from services.train.lifting import LiftNet
 from services.train.lifting_train import save_lifter
-from shared.modelcard import WEIGHTS_NAME
+from shared.modelcard import CARD_NAME, WEIGHTS_NAME
 from tests.services.synth.heldout_support import SEQUENCES, write_h36m_subject
 
 SAMPLE = REPO / "data" / "sample"
@@ -48,6 +48,7 @@ def toy_config(folder: Path) -> Path:
     cfg["finetune"] = {"synthetic_shards": 1, "max_steps": 2, "decay_steps": 2, "warmup_steps": 1}
     cfg["regressor"] = {"head": "regressor", "max_steps": 2, "decay_steps": 2, "warmup_steps": 1}
     cfg["lift"] = {"shard_size": 500}
+    cfg["quantize"] = {**cfg["quantize"], "count": 16}
     subject = write_h36m_subject(folder / "h36m" / "S9.npz", SEQUENCES)  # the held-out subject, outside DATA
     cfg["heldout3d"] = {"subject": f"h36m:{subject}", "num_poses": 3, "seed": 1, "shard_size": 2}
     cfg["extend"] = {"synthesis": {"num_poses": 2, "seed": 1}, "fix_sides_px": 20.0, "min_gain_px": -1000.0,
@@ -91,6 +92,8 @@ def test_all_makes_and_ships_the_model_from_an_outside_root(made):
     assert card["id"] == json.loads(CONFIG.read_text())["model_ids"]["finetune"]
     assert (model_dir / "weights.pt").is_file() and card["training"]["reproduce"] == REPRODUCE
     assert card["test_time_flip"] and card["test_time_zoom"] > 1.0
+    # Served int8 (config quantize), calibrated on the toy's count of crops.
+    assert card["derived"]["step"] == "quantize" and card["derived"]["settings"]["calibration_crops"] == 16
     # The card names the working root as $RECIPE_ROOT and holds no absolute path; its command runs as written.
     text = json.dumps(card)
     assert str(root) not in text and "$RECIPE_ROOT/finetune" in card["training"]["settings"]["run_dir"]
@@ -144,6 +147,8 @@ def test_reexport_keeps_the_shipped_lifting_network(shipped_copy):
     # Still lifted, with the same lifter, mean top-1 and segment lengths.
     assert new["lifting"] == lifted["lifting"] and new["answer"] == lifted["answer"]
     assert new["lifting"]["mean_top1"] and new["lifting"]["segment_lengths_mm"]["hip_width"] == 266.0
+    # Served int8 again, from the float re-export of the same weights and lifter.
+    assert new["derived"]["step"] == "quantize" and new["derived"]["from_version"] != card["version"]
 
 
 @pytest.mark.slow
@@ -263,3 +268,28 @@ def test_an_evaluation_older_than_the_runs_checkpoint_is_stale(tmp_path):
     assert not evaluates_last_checkpoint(tmp_path, averaged=True)  # the run trained on (or anew) after it
     os.utime(evaluation, ns=(3 * 10**18, 3 * 10**18))
     assert evaluates_last_checkpoint(tmp_path, averaged=True)
+
+
+def test_keep_from_old_card_holds_what_still_describes_the_new_graph(tmp_path):
+    old = {"onnx_sha256": "a" * 64, "lifting": {"weights_sha256": "c" * 64},
+           "training": {"lifting": {"material": "6000 poses"}},
+           "metrics": {"pose_2d": 1.0, HELDOUT_3D_KEY: {"pa": {"top1": 97.5}}}}
+    cards = {"same": ("a" * 64, "c" * 64), "other-graph": ("b" * 64, "c" * 64), "other-lifter": ("b" * 64, "d" * 64)}
+    for name, (graph, lifter) in cards.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / CARD_NAME).write_text(json.dumps({
+            "onnx_sha256": graph, "lifting": {"weights_sha256": lifter}, "training": {"command": "x"},
+            "metrics": {"pose_2d": 2.0}}))
+    assert keep_from_old_card(tmp_path / "same", old) == ["training.lifting", f"metrics.{HELDOUT_3D_KEY}"]
+    card = json.loads((tmp_path / "same" / CARD_NAME).read_text())
+    assert card["metrics"] == {"pose_2d": 2.0, HELDOUT_3D_KEY: {"pa": {"top1": 97.5}}}
+    assert card["training"] == {"command": "x", "lifting": {"material": "6000 poses"}}
+    # Another graph: its own 3D figures are still to be measured; the same lifter was still made that way.
+    assert keep_from_old_card(tmp_path / "other-graph", old) == ["training.lifting"]
+    assert json.loads((tmp_path / "other-graph" / CARD_NAME).read_text())["metrics"] == {"pose_2d": 2.0}
+    assert keep_from_old_card(tmp_path / "other-lifter", old) == []
+    assert "lifting" not in json.loads((tmp_path / "other-lifter" / CARD_NAME).read_text())["training"]
+    # A card without a lifter keeps nothing of the kind.
+    (tmp_path / "plain").mkdir()
+    (tmp_path / "plain" / CARD_NAME).write_text(json.dumps({"onnx_sha256": "e" * 64, "training": {}, "metrics": {}}))
+    assert keep_from_old_card(tmp_path / "plain", {"onnx_sha256": "f" * 64, "training": {}, "metrics": {}}) == []
