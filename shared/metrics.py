@@ -83,9 +83,13 @@ def procrustes_align(pred: np.ndarray, gt: np.ndarray, with_scale: bool = True) 
     R (a proper rotation, det = +1) and translation t that minimise
     sum_j |s R pred_j + t - gt_j|^2.
     """
-    scale, rot, mu_p, mu_g = procrustes_fit(pred, gt, with_scale)
-    aligned = scale[..., None, None] * ((np.asarray(pred, np.float64) - mu_p) @ np.swapaxes(rot, -1, -2))
-    return aligned + mu_g
+    return apply_procrustes(pred, procrustes_fit(pred, gt, with_scale))
+
+
+def apply_procrustes(pred: np.ndarray, fit: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    """pred (..., J, 3) moved by a ``procrustes_fit`` of it: s R (pred - mu_pred) + mu_gt, (..., J, 3)."""
+    scale, rot, mu_p, mu_g = fit
+    return scale[..., None, None] * ((np.asarray(pred, np.float64) - mu_p) @ np.swapaxes(rot, -1, -2)) + mu_g
 
 
 def pa_mpjpe(pred: np.ndarray, gt: np.ndarray, joints: Sequence[int] = EVAL_JOINTS) -> np.ndarray:

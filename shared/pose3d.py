@@ -23,7 +23,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from shared.errors import ShapeError
-from shared.metrics import procrustes_align, procrustes_fit
+from shared.metrics import apply_procrustes, procrustes_align, procrustes_fit
 from shared.skeleton import JOINT_GROUPS, JOINT_INDEX, NUM_JOINTS
 
 #: Every joint: the 3D errors are averaged over the 14.
@@ -151,9 +151,9 @@ def global_rotation(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
     """
     pred, gt = _check_hypotheses(np.asarray(pred)[:, None], gt)
     pred = pred[:, 0]
-    _, rot, _, _ = procrustes_fit(pred, gt, with_scale=False)
-    rigid = np.linalg.norm(procrustes_align(pred, gt, with_scale=False) - gt, axis=-1).mean()
-    angles = np.median(np.abs(rotation_angles(rot)), axis=0)
+    fit = procrustes_fit(pred, gt, with_scale=False)
+    rigid = np.linalg.norm(apply_procrustes(pred, fit) - gt, axis=-1).mean()
+    angles = np.median(np.abs(rotation_angles(fit[1])), axis=0)
     return {"mpjpe_rigid": float(rigid), **{k: float(v) for k, v in zip((*ROTATION_AXES, "whole"), angles)}}
 
 

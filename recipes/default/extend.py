@@ -178,9 +178,8 @@ def keep_from_old_card(model_dir: Path, old_card: dict) -> list[str]:
     card_path = model_dir / CARD_NAME
     new, kept = json.loads(card_path.read_text()), []
     made = old_card.get("training", {}).get("lifting")
-    same_lifter = (new.get("lifting") or {}).get("weights_sha256") == (old_card.get("lifting") or {}).get(
-        "weights_sha256", "")
-    if made is not None and same_lifter:
+    lifter = (new.get("lifting") or {}).get("weights_sha256")
+    if made is not None and lifter is not None and lifter == (old_card.get("lifting") or {}).get("weights_sha256"):
         new["training"]["lifting"] = made
         kept.append("training.lifting")
     figures = old_card.get("metrics", {}).get(HELDOUT_3D_KEY)

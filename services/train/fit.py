@@ -362,7 +362,7 @@ def train_until_done(run: Run, stages: Stages, stop: list[int]) -> None:
     s = run.settings
     stages.meter = Meter()
     bar = progress_bar(total=s.max_steps, initial=run.step, desc="fit", unit="step", disable=not run.is_main,
-               dynamic_ncols=True)
+                       dynamic_ncols=True)
     while run.step < s.max_steps and not stop:
         stages.train_stream.set_epoch(run.epoch, run.batch_in_epoch, s.batch_size)
         loader = make_loader(stages.train_stream, s.batch_size, s.num_workers, drop_last=True,
