@@ -50,6 +50,8 @@ from services.train.labels import in_split
 from services.train.predictors import OnnxPredictor
 from services.train.lift import usable_entries
 
+#: The per-sample arrays of a material file, in the order of the module docstring.
+MATERIAL_KEYS = ("pose_3d", "pose_2d", "mocap_ids", "net_2d", "class_ids", "scores", "net_3d")
 LIFT_SHARD_SIZE = 500  # recipes/default/config.json's lift.shard_size
 LIFT_VAL_FRACTION = 0.05  # fit's default validation fraction
 
@@ -115,43 +117,29 @@ def collect(model_dir: Path, mocap: list[tuple[str, Path]], images: list[tuple[s
     predictor = OnnxPredictor(model_dir, threads=1)
     rng = np.random.default_rng(seed)
     picks = rng.permutation(len(library))[:num_poses]
-    parts: dict[str, list] = {k: [] for k in ("pose_3d", "pose_2d", "mocap_ids", "net_2d", "class_ids",
-                                               "scores", "net_3d")}
+    parts: dict[str, list] = {k: [] for k in MATERIAL_KEYS}
     index = None
     for start in range(0, len(picks), batch_size):
         if index is None or (pool_photos is not None and start % chunk == 0):
             size = len(photos) if pool_photos is None else min(pool_photos, len(photos))
             index = subset_index(images, photos, rng.choice(len(photos), size, replace=False))
         samples, batch = render(library, index, picks[start:start + batch_size], seed * 100_000 + start)
-        out = predictor.predict(batch)
-        parts["pose_3d"].append(np.stack([s.pose_3d for s in samples]))
-        parts["pose_2d"].append(np.stack([s.pose_2d for s in samples]))
-        parts["mocap_ids"].append(np.array([s.mocap_id for s in samples]))
-        parts["net_2d"].append(out["poses_2d"][:, 0])
-        parts["class_ids"].append(out["class_ids"])
-        parts["scores"].append(out["scores"])
-        parts["net_3d"].append(out["poses_3d"].astype(np.float32))
+        add_answers(parts, np.stack([s.pose_3d for s in samples]), np.stack([s.pose_2d for s in samples]),
+                    np.array([s.mocap_id for s in samples]), predictor.predict(batch))
         print(f"{start + len(samples)}/{len(picks)} images", flush=True)
-    arrays = {k: np.concatenate(v) for k, v in parts.items()}
-    arrays["model_version"] = np.array(predictor.card["version"])
-    return arrays
+    return joined(parts, predictor)
 
 
 def material_from_shards(model_dir: Path, shard_dir: Path, batch_size: int = 32) -> dict[str, np.ndarray]:
     """The material of the module docstring for the samples of a synthesis shard folder (``shards.list_shards``)."""
     predictor = OnnxPredictor(model_dir, threads=1)
-    parts: dict[str, list] = {k: [] for k in ("pose_3d", "pose_2d", "mocap_ids", "net_2d", "class_ids",
-                                               "scores", "net_3d")}
+    parts: dict[str, list] = {k: [] for k in MATERIAL_KEYS}
 
     def flush(images: list, labels: list) -> None:
         out = predictor.predict(np.stack(images).astype(np.float32))
-        parts["pose_3d"].append(np.array([lb["pose_3d"] for lb in labels], np.float32))
-        parts["pose_2d"].append(np.array([lb["pose_2d"] for lb in labels], np.float32))
-        parts["mocap_ids"].append(np.array([lb["mocap"]["id"] for lb in labels]))
-        parts["net_2d"].append(out["poses_2d"][:, 0])
-        parts["class_ids"].append(out["class_ids"])
-        parts["scores"].append(out["scores"])
-        parts["net_3d"].append(out["poses_3d"].astype(np.float32))
+        add_answers(parts, np.array([lb["pose_3d"] for lb in labels], np.float32),
+                    np.array([lb["pose_2d"] for lb in labels], np.float32),
+                    np.array([lb["mocap"]["id"] for lb in labels]), out)
         images.clear()
         labels.clear()
 
@@ -164,6 +152,22 @@ def material_from_shards(model_dir: Path, shard_dir: Path, batch_size: int = 32)
                 flush(images, labels)
     if images:
         flush(images, labels)
+    return joined(parts, predictor)
+
+
+def add_answers(parts: dict[str, list], pose_3d: np.ndarray, pose_2d: np.ndarray, mocap_ids: np.ndarray,
+                out: dict[str, np.ndarray]) -> None:
+    """One batch of B samples appended to the material's ``parts`` ({MATERIAL_KEYS: lists}): its labels
+    (pose_3d (B, 14, 3) mm, pose_2d (B, 14, 2) px, mocap_ids (B,)) and the model's answers ``out``
+    (``OnnxPredictor.predict``)."""
+    for key, value in (("pose_3d", pose_3d), ("pose_2d", pose_2d), ("mocap_ids", mocap_ids),
+                       ("net_2d", out["poses_2d"][:, 0]), ("class_ids", out["class_ids"]),
+                       ("scores", out["scores"]), ("net_3d", out["poses_3d"].astype(np.float32))):
+        parts[key].append(value)
+
+
+def joined(parts: dict[str, list], predictor: OnnxPredictor) -> dict[str, np.ndarray]:
+    """The material's arrays: ``parts`` concatenated, and the answering model's version."""
     arrays = {k: np.concatenate(v) for k, v in parts.items()}
     arrays["model_version"] = np.array(predictor.card["version"])
     return arrays
