@@ -4,22 +4,25 @@ import pytest
 import torch
 
 from services.train.export import check_parity, export_onnx
+from services.train.heldout import image_batches, read_heldout_labels
 from services.train.lifted_graph import LiftedGraph
 from services.train.lifting import (RETARGET_CHAIN, RETARGET_SEGMENTS, LiftNet, bone_lengths, fit_projection, lift,
                                     normalise_2d, normalise_anchor, posterior_mean_top1, procrustes_error,
                                     retarget_bones)
-from services.train.lifting_data import photo_ids, subset_index
+from services.train.lifting_data import MATERIAL_KEYS, material_from_shards, photo_ids, subset_index
 from services.train.lifting_eval import paired, pelvis_mpjpe, summarise
 from services.train.lifting_train import (Batches, class_fit_costs, load_lifter, load_materials, loss_terms,
                                           save_lifter, train)
 from services.train.graph import ExportGraph
 from services.train.models import build_model
+from services.train.predictors import OnnxPredictor
 from shared.camera import weak_perspective_fit
 from shared.modelcard import INPUT_NAME, OUTPUT_NAMES
 from shared.pose3d import segment_lengths
 from shared.skeleton import JOINT_INDEX, TORSO_JOINTS
 from shared.sources import base_id
-from tests.services.synth.heldout_support import LSP_FIXTURE
+from scripts.fixture_model import build_model_dir
+from tests.services.synth.heldout_support import LSP_FIXTURE, build_tiny_heldout
 
 
 def _pose(seed=0, n=None):
@@ -266,3 +269,21 @@ def test_material_files_are_read_one_after_another_from_one_model_version(tmp_pa
     assert str(both["model_version"]) == "v1" and both["photos_sha256"].tolist() == ["a", "b"]
     with pytest.raises(SystemExit, match="several model versions"):
         load_materials([tmp_path / "a.npz", tmp_path / "c.npz"])
+
+
+def test_material_from_shards_keeps_each_label_beside_the_model_s_answer(tmp_path):
+    # 3 samples in 2 shards, answered 2 at a time: the second batch is the remainder.
+    shard = build_tiny_heldout(tmp_path)["shard"]
+    model = build_model_dir(tmp_path / "model")
+    material = material_from_shards(model, shard, batch_size=2)
+    truth = read_heldout_labels(shard)
+    assert set(material) == {*MATERIAL_KEYS, "model_version"} and len(material["pose_3d"]) == 3
+    assert np.allclose(material["pose_3d"], truth.pose_3d, atol=1e-3)
+    assert np.allclose(material["pose_2d"], truth.pose_2d, atol=1e-3)
+    assert material["mocap_ids"].tolist() == truth.mocap_ids
+    predictor = OnnxPredictor(model, threads=1)
+    out = predictor.predict(np.concatenate(list(image_batches(shard, 8))))
+    assert np.array_equal(material["class_ids"], out["class_ids"])
+    assert np.allclose(material["net_2d"], out["poses_2d"][:, 0]) and np.allclose(material["scores"], out["scores"])
+    assert np.allclose(material["net_3d"], out["poses_3d"], atol=1e-3)
+    assert str(material["model_version"]) == predictor.card["version"]
