@@ -1,8 +1,8 @@
 """The lifting network's training material: a served model's real 2D answers on synthetic images.
 
     python -m services.train.lifting_data --model MODEL_DIR --mocap h36m:DIR/S1.npz [...] --images lsp:DIR
-        --exclude-ids JSON [--lifted-split exclude|only|keep] [--pool-photos N] --num-poses N --seed S
-        --out FILE.npz
+        (--exclude-ids JSON [--lifted-split exclude|only|keep] | --include-ids JSON) [--pool-photos N]
+        --num-poses N --seed S --out FILE.npz
     python -m services.train.lifting_data --model MODEL_DIR --shards SHARD_DIR --out FILE.npz
 
 Poses of the given MoCap sources (the 5 cm rule of ``mocap.build_library``) are
@@ -13,7 +13,10 @@ photos). The photos whose lifted samples fall in a fine-tuning run's validation
 split (``lifted_split_ids``) are left out too (``--lifted-split exclude``), so
 that neither validation set reaches training material; ``--lifted-split only``
 renders from those photos alone, for a validation set on photos the model did
-not fit. ``--pool-photos N`` renders each chunk of poses from its own random
+not fit in its real-photo training (its synthetic training images were pasted
+from them all the same). ``--include-ids`` renders from the listed photos
+alone: the held-out validation photos, which the model never saw in any form,
+for a validation set in the regime of photos new to it. ``--pool-photos N`` renders each chunk of poses from its own random
 N photos: a held-out pool is small (500 photos), and its composites coarser. The model (its ONNX graph,
 test-time flip and zoom included) answers every image; the file keeps, per
 image, the label and the answer:
@@ -98,6 +101,18 @@ def render(library, index, picks: np.ndarray, seed: int) -> tuple[list, np.ndarr
 def photo_ids(images: list[tuple[str, Path]], exclude: set[str] | None) -> list[str]:
     """The ids of the annotated photos of the image sources less ``exclude``, in pool order."""
     return list(load_pool(images, mirror=False, exclude_ids=exclude).ids)
+
+
+def material_photos(images: list[tuple[str, Path]], exclude: set[str], lifted_split: str = "exclude",
+                    include: set[str] | None = None) -> list[str]:
+    """The photo ids to render from, in pool order: those of ``include`` when given, else all less
+    ``exclude`` with the lifted validation split's photos left out, kept alone or kept (``lifted_split``:
+    "exclude", "only" or "keep"; ``lifted_split_ids``)."""
+    if include is not None:
+        return [i for i in photo_ids(images, None) if i in include]
+    split = lifted_split_ids(images, exclude)
+    photos = photo_ids(images, exclude | split if lifted_split == "exclude" else exclude)
+    return [i for i in photos if i in split] if lifted_split == "only" else photos
 
 
 def subset_index(images: list[tuple[str, Path]], photos: list[str], keep: np.ndarray):
@@ -188,7 +203,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shards", type=Path, help="answer the samples of this shard folder instead of rendering")
     p.add_argument("--mocap", nargs="+", type=source_arg)
     p.add_argument("--images", nargs="+", type=source_arg)
-    p.add_argument("--exclude-ids", type=Path)
+    photos = p.add_mutually_exclusive_group()
+    photos.add_argument("--exclude-ids", type=Path)
+    photos.add_argument("--include-ids", type=Path, help="render from these photos only (no --lifted-split)")
     p.add_argument("--lifted-split", choices=("exclude", "only", "keep"), default="exclude",
                    help="the photos of the lifted validation split: left out, the only ones, or kept")
     p.add_argument("--pool-photos", type=int, default=None, help="render each chunk from this many photos")
@@ -204,14 +221,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         save_npz(args.out, material_from_shards(args.model, args.shards))
         print(f"wrote the answers on {args.shards} to {args.out}")
         return 0
-    exclude = set(read_id_list(args.exclude_ids))
-    split = lifted_split_ids(args.images, exclude)
-    if args.lifted_split == "exclude":
-        exclude |= split
-    photos = photo_ids(args.images, exclude)
-    if args.lifted_split == "only":
-        photos = [i for i in photos if i in split]
-    print(f"rendering from {len(photos)} photos (lifted validation split: {args.lifted_split})", flush=True)
+    include = None if args.include_ids is None else set(read_id_list(args.include_ids))
+    exclude = set() if args.exclude_ids is None else set(read_id_list(args.exclude_ids))
+    photos = material_photos(args.images, exclude, args.lifted_split, include)
+    which = f"those of {args.include_ids}" if include is not None else f"lifted validation split: {args.lifted_split}"
+    print(f"rendering from {len(photos)} photos ({which})", flush=True)
     arrays = collect(args.model, args.mocap, args.images, photos, args.num_poses, args.seed, args.pool_photos)
     arrays["photos_sha256"] = np.array(hashlib.sha256("\n".join(sorted(photos)).encode()).hexdigest())
     save_npz(args.out, arrays)

@@ -2,7 +2,7 @@
 
     python -m services.train.lifting_eval --material VAL.npz --classes WEIGHTS.pt --mocap h36m:DIR/S1.npz [...]
         [--lifter LIFTER.pt] [--alpha A ...] [--tie-xy] [--retarget] [--mean-top1] [--json OUT.json]
-        [--upright-cache FILE.npy]
+        [--upright-cache FILE.npy] [--error-gain G] [--error-cap PX]
 
 Over the 14 joints: PA-MPJPE (similarity Procrustes) and the MPJPE after
 centring both poses on the pelvis, each for the top-1, the best of 5 and the
@@ -19,6 +19,13 @@ weak-perspective scale), so every hypothesis projects exactly onto the 2D branch
 ``--mean-top1`` answers the score-weighted mean of the hypotheses as the top-1
 (``lifting.posterior_mean_top1``); ``--retarget`` then sets the lifted poses'
 segment lengths to the medians of the ``--mocap`` library (``lifting.retarget_bones``).
+
+``--error-gain`` and ``--error-cap`` ask what a better 2D answer would buy: the
+lifting network reads the label's 2D pose plus G times the 2D answer's error,
+each joint's error then clipped to PX (``scaled_2d_error``). On synthetic
+images that bounds what any image model could reach: an image is a function of
+its label's 2D pose alone (``shared.synthesis``), so it holds no evidence of
+depth beyond that 2D pose.
 """
 
 from __future__ import annotations
@@ -39,7 +46,7 @@ from services.train.lifting_train import load_lifter, load_material
 from shared.camera import place_on_image, view_pose, weak_perspective_fit
 from shared.metrics import pa_mpjpe
 from shared.mocap import build_library
-from shared.pose3d import median_segment_lengths, paired_comparison, pelvis_centred
+from shared.pose3d import global_rotation, median_segment_lengths, paired_comparison, pelvis_centred
 from shared.skeleton import BONES, JOINTS, NUM_JOINTS
 
 ALL_JOINTS = tuple(range(NUM_JOINTS))
@@ -55,6 +62,18 @@ def hypothesis_errors(poses: np.ndarray, gt: np.ndarray) -> dict[str, np.ndarray
     """poses (N, T, 14, 3) mm, gt (N, 14, 3) mm -> {"pa", "pelvis"}: (N, T) mm each, over the 14 joints."""
     g = np.broadcast_to(np.asarray(gt, np.float64)[:, None], poses.shape)
     return {"pa": pa_mpjpe(poses, g, ALL_JOINTS), "pelvis": pelvis_mpjpe(poses, g)}
+
+
+def scaled_2d_error(net_2d: np.ndarray, label_2d: np.ndarray, gain: float = 1.0,
+                    cap_px: float | None = None) -> np.ndarray:
+    """(N, 14, 2) px each -> (N, 14, 2) px: ``label_2d`` plus ``gain`` times the answer's error
+    (``net_2d - label_2d``), each joint's error then no longer than ``cap_px`` (None: uncapped)."""
+    label_2d = np.asarray(label_2d, np.float64)
+    error = gain * (np.asarray(net_2d, np.float64) - label_2d)
+    if cap_px is not None:
+        norm = np.linalg.norm(error, axis=-1, keepdims=True)
+        error = error * np.minimum(1.0, cap_px / np.maximum(norm, 1e-12))
+    return (label_2d + error).astype(np.float32)
 
 
 def summarise(errors: np.ndarray) -> dict[str, float | list[float]]:
@@ -130,11 +149,13 @@ def score(name: str, poses: np.ndarray, material: dict, fixed: np.ndarray) -> di
     fixed_pa = hypothesis_errors(np.broadcast_to(fixed, gt.shape)[:, None], gt)["pa"][:, 0]
     out = {"name": name, "pa": summarise(errors["pa"]), "pelvis": summarise(errors["pelvis"]),
            "vs_upright_pa": paired(errors["pa"][:, 0], fixed_pa), "bones": bone_medians(poses[:, 0]),
-           "rank_of_best_pa": float(errors["pa"].argmin(axis=1).mean() + 1)}
+           "rank_of_best_pa": float(errors["pa"].argmin(axis=1).mean() + 1),
+           "rotation": global_rotation(poses[:, 0], gt)}
     print(f"{name:40s} PA top1 {out['pa']['top1']:6.1f} best5 {out['pa']['best5']:6.1f} "
           f"ranks {out['pa']['by_rank']} | pelvis top1 {out['pelvis']['top1']:6.1f} "
           f"best5 {out['pelvis']['best5']:6.1f} | vs upright {out['vs_upright_pa']['mean_diff']:+.1f} "
-          f"± {out['vs_upright_pa']['se']:.1f} won {out['vs_upright_pa']['won']:.2f}", flush=True)
+          f"± {out['vs_upright_pa']['se']:.1f} won {out['vs_upright_pa']['won']:.2f} | turned "
+          f"{out['rotation']['whole']:.1f} deg, rigid {out['rotation']['mpjpe_rigid']:.1f}", flush=True)
     return out
 
 
@@ -155,6 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tie-xy", action="store_true")
     p.add_argument("--retarget", action="store_true", help="segment lengths set to the --mocap library's medians")
     p.add_argument("--mean-top1", action="store_true", help="the top-1 is the score-weighted mean of all")
+    p.add_argument("--error-gain", type=float, default=1.0,
+                   help="the lifting network reads the label's 2D plus this times the 2D answer's error")
+    p.add_argument("--error-cap", type=float, help="each joint's 2D error then clipped to this (px)")
     p.add_argument("--json", type=Path)
     return p
 
@@ -178,8 +202,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.lifter is not None:
         net, _ = load_lifter(args.lifter)
         lengths = library_segment_lengths(args.mocap) if args.retarget else None
+        label_2d = material["pose_2d"]
+        lifted_input = dict(material, net_2d=scaled_2d_error(material["net_2d"], label_2d, args.error_gain,
+                                                             args.error_cap))
+        print(f"the lifting network reads a 2D pose "
+              f"{np.linalg.norm(lifted_input['net_2d'] - label_2d, axis=-1).mean():.2f} px from the label's")
         for alpha in args.alpha:
-            answers = lifted_answers(net, material, means_3d, alpha, args.tie_xy, lengths=lengths,
+            answers = lifted_answers(net, lifted_input, means_3d, alpha, args.tie_xy, lengths=lengths,
                                      mean_top1=args.mean_top1)
             name = (f"lifted alpha {alpha}{' tie-xy' if args.tie_xy else ''}"
                     f"{' mean-top1' if args.mean_top1 else ''}{' retargeted' if args.retarget else ''}")
@@ -188,7 +217,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             results[-1]["paired_vs_model_pa"] = paired(
                 hypothesis_errors(answers["poses_3d"][:, :1], gt)["pa"][:, 0],
                 hypothesis_errors(material["net_3d"][:, :1].astype(np.float64), gt)["pa"][:, 0])
-            proj = np.linalg.norm(answers["poses_2d"][:, 0] - material["net_2d"], axis=-1).mean()
+            proj = np.linalg.norm(answers["poses_2d"][:, 0] - lifted_input["net_2d"], axis=-1).mean()
             print(f"    top-1 fitted projection vs the 2D answer: {proj:.2f} px; bones {results[-1]['bone_ratio']}"
                   f"; vs model {results[-1]['paired_vs_model_pa']}")
     if args.json:

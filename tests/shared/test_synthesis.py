@@ -98,6 +98,20 @@ def test_compose_image_uses_the_matched_pixels(index):
     np.testing.assert_array_equal(composite.matches, search(index, pose_2d)[0])
 
 
+def test_the_image_depends_on_the_3d_pose_only_through_its_projection(index):
+    # Each joint moved along its own ray from the camera centre: the same 2D pose, other depths.
+    pose_3d, _, camera = one_view(2)
+    centre = np.array([0.0, 0.0, -camera.distance_mm])
+    along_ray = centre + (pose_3d - centre) * np.linspace(0.9, 1.1, NUM_JOINTS)[:, None]
+    a = synthesize(pose_3d, camera, index, np.random.default_rng(0))
+    b = synthesize(along_ray, camera, index, np.random.default_rng(1))
+    assert np.abs(a.pose_3d[:, 2] - b.pose_3d[:, 2]).max() > 500
+    np.testing.assert_allclose(a.pose_2d, b.pose_2d, atol=1e-3)
+    # So no image model can tell these 3D poses apart: the image carries no depth beyond the 2D pose.
+    np.testing.assert_array_equal(a.image, b.image)
+    assert a.source_ids == b.source_ids
+
+
 def test_synthesize_rejects_bad_poses(index):
     pose_3d, _, camera = one_view()
     bad = pose_3d.copy()

@@ -9,8 +9,8 @@ from services.train.lifted_graph import LiftedGraph
 from services.train.lifting import (RETARGET_CHAIN, RETARGET_SEGMENTS, LiftNet, bone_lengths, fit_projection, lift,
                                     normalise_2d, normalise_anchor, posterior_mean_top1, procrustes_error,
                                     retarget_bones)
-from services.train.lifting_data import MATERIAL_KEYS, material_from_shards, photo_ids, subset_index
-from services.train.lifting_eval import paired, pelvis_mpjpe, summarise
+from services.train.lifting_data import MATERIAL_KEYS, material_from_shards, material_photos, photo_ids, subset_index
+from services.train.lifting_eval import paired, pelvis_mpjpe, scaled_2d_error, summarise
 from services.train.lifting_train import (Batches, class_fit_costs, load_lifter, load_materials, loss_terms,
                                           save_lifter, train)
 from services.train.graph import ExportGraph
@@ -183,6 +183,20 @@ def test_metrics_by_hand():
     assert p["se"] == pytest.approx(np.std([-1.0, 1.0, 0.0], ddof=1) / np.sqrt(3))
 
 
+def test_scaled_2d_error_by_hand():
+    label = np.full((1, 14, 2), 100.0)
+    answer = label.copy()
+    answer[0, 3] += [3.0, 4.0]  # one joint 5 px off, the rest exact
+    np.testing.assert_allclose(scaled_2d_error(answer, label), answer)
+    np.testing.assert_allclose(scaled_2d_error(answer, label, gain=0.0), label)
+    doubled = scaled_2d_error(answer, label, gain=2.0)
+    np.testing.assert_allclose(doubled[0, 3], [106.0, 108.0])
+    np.testing.assert_allclose(np.delete(doubled[0], 3, axis=0), 100.0)
+    # A cap shortens an error along its own direction and leaves shorter ones (and exact joints) as they are.
+    np.testing.assert_allclose(scaled_2d_error(answer, label, gain=2.0, cap_px=5.0)[0, 3], [103.0, 104.0])
+    np.testing.assert_allclose(scaled_2d_error(answer, label, gain=2.0, cap_px=20.0), doubled)
+
+
 def test_posterior_mean_top1_by_hand():
     poses = torch.stack([torch.full((14, 3), 4.0), torch.zeros(14, 3), torch.full((14, 3), -8.0)])[None]
     out = posterior_mean_top1(poses, torch.log(torch.tensor([[3.0, 1.0, 0.0]]).clamp_min(1e-30)))
@@ -258,6 +272,14 @@ def test_the_material_pool_holds_the_chosen_photos_and_no_other():
     photos = photo_ids(images, {"lsp/im00001"})
     index = subset_index(images, photos, np.array([0, 2]))
     assert {base_id(i) for i in index.pool.ids} == {photos[0], photos[2]}
+
+
+def test_material_photos_are_the_listed_ones_or_all_but_the_excluded_in_pool_order():
+    images = [("lsp", LSP_FIXTURE)]
+    every = photo_ids(images, None)
+    assert material_photos(images, {every[1]}) == [every[0], *every[2:]]
+    # Listed photos are taken even where they would be excluded, and in pool order, not the list's.
+    assert material_photos(images, {every[1]}, include={every[5], every[1], "lsp/absent"}) == [every[1], every[5]]
 
 
 def test_material_files_are_read_one_after_another_from_one_model_version(tmp_path):
