@@ -55,6 +55,13 @@ ERASE_AREA = (0.02, 0.2)
 
 ERASE_ASPECT = (0.3, 1 / 0.3)
 
+#: ``disguise_photo``: the range of each channel's gain, its largest offset (0..255 levels), the blur's
+#: sigma (px) and the resampling factor.
+DISGUISE_GAIN = (0.7, 1.3)
+DISGUISE_OFFSET = 25.0
+DISGUISE_BLUR_PX = 1.2
+DISGUISE_DOWNSAMPLE = 2
+
 
 def draw_rolls(aug: Augment, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
     """Roll angles in degrees: uniform in +-180 with probability roll_prob, else uniform in +-tilt_deg."""
@@ -101,6 +108,26 @@ def zoom_sample(image: np.ndarray, pose_2d: np.ndarray, scale: float, shift: tup
 def jitter_colour(image: np.ndarray, gains: np.ndarray) -> np.ndarray:
     """Multiply each channel of an (H, W, 3) uint8 image by ``gains`` (3,), saturating."""
     return np.clip(image.astype(np.float32) * gains.astype(np.float32), 0, 255).astype(np.uint8)
+
+
+def disguise_photo(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A source photo made unlike itself: (H, W, 3) uint8 -> (H, W, 3) uint8.
+
+    Each channel is scaled by a gain in ``DISGUISE_GAIN`` and shifted by up to
+    ``DISGUISE_OFFSET`` (uniform), the channels are shuffled, the image is
+    blurred (Gaussian, sigma ``DISGUISE_BLUR_PX``) and resampled down by
+    ``DISGUISE_DOWNSAMPLE`` and back (area, then bilinear); it saturates once,
+    at the end. A network errs in 2D on images pasted from such photos about as
+    on images pasted from photos it never saw (docs/lifting.md, which also
+    shows that a lifting network trained on such material does worse).
+    """
+    h, w = image.shape[:2]
+    out = image.astype(np.float32) * rng.uniform(*DISGUISE_GAIN, 3).astype(np.float32)
+    out = (out + rng.uniform(-DISGUISE_OFFSET, DISGUISE_OFFSET, 3).astype(np.float32))[..., rng.permutation(3)]
+    out = cv2.GaussianBlur(out, (0, 0), DISGUISE_BLUR_PX)
+    small = (max(8, w // DISGUISE_DOWNSAMPLE), max(8, h // DISGUISE_DOWNSAMPLE))
+    out = cv2.resize(cv2.resize(out, small, interpolation=cv2.INTER_AREA), (w, h))
+    return np.clip(out, 0, 255).astype(np.uint8)
 
 
 def erase_rectangle(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:

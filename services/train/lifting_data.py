@@ -2,7 +2,7 @@
 
     python -m services.train.lifting_data --model MODEL_DIR --mocap h36m:DIR/S1.npz [...] --images lsp:DIR
         (--exclude-ids JSON [--lifted-split exclude|only|keep] | --include-ids JSON) [--pool-photos N]
-        --num-poses N --seed S --out FILE.npz
+        [--disguise-photos] --num-poses N --seed S --out FILE.npz
     python -m services.train.lifting_data --model MODEL_DIR --shards SHARD_DIR --out FILE.npz
 
 Poses of the given MoCap sources (the 5 cm rule of ``mocap.build_library``) are
@@ -16,8 +16,11 @@ renders from those photos alone, for a validation set on photos the model did
 not fit in its real-photo training (its synthetic training images were pasted
 from them all the same). ``--include-ids`` renders from the listed photos
 alone: the held-out validation photos, which the model never saw in any form,
-for a validation set in the regime of photos new to it. ``--pool-photos N`` renders each chunk of poses from its own random
-N photos: a held-out pool is small (500 photos), and its composites coarser. The model (its ONNX graph,
+for a validation set in the regime of photos new to it. ``--pool-photos N``
+renders each chunk of poses from its own random N photos: a held-out pool is
+small (500 photos), and its composites coarser. ``--disguise-photos`` changes
+each photo's colours and sharpness first (``augment.disguise_photo``): the model
+then errs on training photos about as on photos it never saw. The model (its ONNX graph,
 test-time flip and zoom included) answers every image; the file keeps, per
 image, the label and the answer:
 
@@ -49,6 +52,7 @@ from shared.shards import decode_jpeg, iter_shard, list_shards
 from shared.sources import load_pool, load_pool_of, read_id_list
 from shared.synthesis import sample_key, synthesize
 from services.common.cli import source_arg
+from services.train.augment import disguise_photo
 from services.train.labels import in_split
 from services.train.predictors import OnnxPredictor
 from services.train.lift import usable_entries
@@ -115,29 +119,36 @@ def material_photos(images: list[tuple[str, Path]], exclude: set[str], lifted_sp
     return [i for i in photos if i in split] if lifted_split == "only" else photos
 
 
-def subset_index(images: list[tuple[str, Path]], photos: list[str], keep: np.ndarray):
+def subset_index(images: list[tuple[str, Path]], photos: list[str], keep: np.ndarray,
+                 disguise: np.random.Generator | None = None):
     """The synthesis index of the photos ``photos[keep]`` and of no other photo of the sources (mirrored,
-    as synthesis uses them)."""
-    return build_index(load_pool_of(images, {photos[int(i)] for i in keep}))
+    as synthesis uses them); with ``disguise``, each photo is first ``augment.disguise_photo``'d with it."""
+    pool = load_pool_of(images, {photos[int(i)] for i in keep})
+    if disguise is not None:
+        pool.images[:] = [disguise_photo(image, disguise) for image in pool.images]
+    return build_index(pool)
 
 
 def collect(model_dir: Path, mocap: list[tuple[str, Path]], images: list[tuple[str, Path]],
             photos: list[str], num_poses: int, seed: int, pool_photos: int | None = None,
-            chunk: int = 256, batch_size: int = 32) -> dict[str, np.ndarray]:
+            chunk: int = 256, batch_size: int = 32, disguise: bool = False) -> dict[str, np.ndarray]:
     """The material of the module docstring, as arrays, rendered from the photos ``photos`` only.
 
     ``pool_photos``: each ``chunk`` of poses is rendered from its own random subset of that many photos
-    (the size of a validation pool, whose composites are coarser than a full pool's); None: all."""
+    (the size of a validation pool, whose composites are coarser than a full pool's); None: all.
+    ``disguise``: the photos are ``augment.disguise_photo``'d first (``--disguise-photos``); the poses,
+    views and photo subsets stay those of the same seed without it."""
     library = build_library(mocap)
     predictor = OnnxPredictor(model_dir, threads=1)
     rng = np.random.default_rng(seed)
+    disguise_rng = np.random.default_rng([seed, 1]) if disguise else None
     picks = rng.permutation(len(library))[:num_poses]
     parts: dict[str, list] = {k: [] for k in MATERIAL_KEYS}
     index = None
     for start in range(0, len(picks), batch_size):
         if index is None or (pool_photos is not None and start % chunk == 0):
             size = len(photos) if pool_photos is None else min(pool_photos, len(photos))
-            index = subset_index(images, photos, rng.choice(len(photos), size, replace=False))
+            index = subset_index(images, photos, rng.choice(len(photos), size, replace=False), disguise_rng)
         samples, batch = render(library, index, picks[start:start + batch_size], seed * 100_000 + start)
         add_answers(parts, np.stack([s.pose_3d for s in samples]), np.stack([s.pose_2d for s in samples]),
                     np.array([s.mocap_id for s in samples]), predictor.predict(batch))
@@ -209,6 +220,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lifted-split", choices=("exclude", "only", "keep"), default="exclude",
                    help="the photos of the lifted validation split: left out, the only ones, or kept")
     p.add_argument("--pool-photos", type=int, default=None, help="render each chunk from this many photos")
+    p.add_argument("--disguise-photos", action="store_true",
+                   help="change each photo's colours and sharpness first, so that the model errs as on new photos")
     p.add_argument("--num-poses", type=int)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True)
@@ -226,7 +239,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     photos = material_photos(args.images, exclude, args.lifted_split, include)
     which = f"those of {args.include_ids}" if include is not None else f"lifted validation split: {args.lifted_split}"
     print(f"rendering from {len(photos)} photos ({which})", flush=True)
-    arrays = collect(args.model, args.mocap, args.images, photos, args.num_poses, args.seed, args.pool_photos)
+    arrays = collect(args.model, args.mocap, args.images, photos, args.num_poses, args.seed, args.pool_photos,
+                     disguise=args.disguise_photos)
     arrays["photos_sha256"] = np.array(hashlib.sha256("\n".join(sorted(photos)).encode()).hexdigest())
     save_npz(args.out, arrays)
     print(f"wrote {len(arrays['pose_3d'])} samples to {args.out}")

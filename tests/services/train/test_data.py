@@ -3,8 +3,9 @@ import pytest
 
 from scripts.toydata import POSE_NAMES, base_poses, make_sample, write_toy_shards
 from services.train import data
-from services.train.augment import (NO_AUGMENT, Augment, augment_sample, draw_rolls, erase_rectangle, mirror_sample,
-                                    roll_sample, zoom_sample)
+from services.train.augment import (DISGUISE_GAIN, DISGUISE_OFFSET, NO_AUGMENT, Augment, augment_sample,
+                                    disguise_photo, draw_rolls, erase_rectangle, mirror_sample, roll_sample,
+                                    zoom_sample)
 from services.train.labels import read_labels, split_fraction
 from shared.camera import view_pose
 from shared.clustering import PoseClasses
@@ -240,6 +241,26 @@ def test_erase_rectangle_fills_one_rectangle_of_the_drawn_size_with_noise():
     # Rounding to whole pixels and clipping to the image move the bounds by a little.
     assert 0.02 * 0.9 <= min(areas) and max(areas) <= 0.2 * 1.05 and max(areas) > 0.15
     assert 0.3 * 0.9 <= min(aspects) and max(aspects) <= 1.1 / 0.3 and min(aspects) < 0.5 < 2.0 < max(aspects)
+
+
+def test_disguise_photo_by_hand_on_a_flat_image_and_it_blurs_an_edge():
+    # Blurring and resampling leave a flat image flat: each output channel is an input channel's
+    # gain and offset, from the same draws in the same order.
+    flat = np.empty((30, 41, 3), np.uint8)
+    flat[:] = [10, 100, 200]
+    rng = np.random.default_rng(5)
+    gains, offsets, order = rng.uniform(*DISGUISE_GAIN, 3), rng.uniform(-DISGUISE_OFFSET, DISGUISE_OFFSET, 3), \
+        rng.permutation(3)
+    want = np.clip(np.array([10.0, 100.0, 200.0]) * gains + offsets, 0, 255)[order]
+    out = disguise_photo(flat, np.random.default_rng(5))
+    assert out.shape == flat.shape and out.dtype == np.uint8
+    assert np.abs(out.astype(float) - np.floor(want)).max() <= 1
+    # A sharp edge comes out spread over several pixels, and the input is left alone.
+    edge = np.zeros((40, 40, 3), np.uint8)
+    edge[:, 20:] = 200
+    soft = disguise_photo(edge, np.random.default_rng(0)).astype(float).mean(axis=(0, 2))
+    assert ((soft > soft.min() + 5) & (soft < soft.max() - 5)).sum() >= 3
+    assert edge[:, :20].max() == 0
 
 
 def test_erase_prob_keeps_the_labels_and_the_draws_before_it():

@@ -274,6 +274,17 @@ def test_the_material_pool_holds_the_chosen_photos_and_no_other():
     assert {base_id(i) for i in index.pool.ids} == {photos[0], photos[2]}
 
 
+def test_a_disguised_material_pool_holds_the_same_entries_with_other_pixels():
+    images = [("lsp", LSP_FIXTURE)]
+    photos = photo_ids(images, None)
+    plain = subset_index(images, photos, np.array([1, 3]))
+    disguised = subset_index(images, photos, np.array([1, 3]), np.random.default_rng(0))
+    assert disguised.pool.ids == plain.pool.ids
+    np.testing.assert_array_equal(disguised.pool.poses, plain.pool.poses)
+    for a, b in zip(plain.pool.images, disguised.pool.images):
+        assert a.shape == b.shape and np.abs(a.astype(int) - b.astype(int)).mean() > 5
+
+
 def test_material_photos_are_the_listed_ones_or_all_but_the_excluded_in_pool_order():
     images = [("lsp", LSP_FIXTURE)]
     every = photo_ids(images, None)
