@@ -20,7 +20,8 @@ for a validation set in the regime of photos new to it. ``--pool-photos N``
 renders each chunk of poses from its own random N photos: a held-out pool is
 small (500 photos), and its composites coarser. ``--disguise-photos`` changes
 each photo's colours and sharpness first (``augment.disguise_photo``): the model
-then errs on training photos about as on photos it never saw. The model (its ONNX graph,
+then errs in 2D on training photos about as on photos it never saw (a lifting
+network trained on such material does worse: docs/lifting.md). The model (its ONNX graph,
 test-time flip and zoom included) answers every image; the file keeps, per
 image, the label and the answer:
 
