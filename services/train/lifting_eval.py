@@ -2,7 +2,7 @@
 
     python -m services.train.lifting_eval --material VAL.npz --classes WEIGHTS.pt --mocap h36m:DIR/S1.npz [...]
         [--lifter LIFTER.pt] [--alpha A ...] [--tie-xy] [--retarget] [--mean-top1] [--json OUT.json]
-        [--upright-cache FILE.npy] [--error-gain G] [--error-cap PX]
+        [--upright-cache FILE.npy] [--error-gain G] [--error-cap PX] [--against LIFTER.pt]
 
 Over the 14 joints: PA-MPJPE (similarity Procrustes) and the MPJPE after
 centring both poses on the pelvis, each for the top-1, the best of 5 and the
@@ -19,6 +19,9 @@ weak-perspective scale), so every hypothesis projects exactly onto the 2D branch
 ``--mean-top1`` answers the score-weighted mean of the hypotheses as the top-1
 (``lifting.posterior_mean_top1``); ``--retarget`` then sets the lifted poses'
 segment lengths to the medians of the ``--mocap`` library (``lifting.retarget_bones``).
+
+``--against`` compares the lifted top-1, sample by sample, with another lifting
+network's under the same settings (``paired_top1``).
 
 ``--error-gain`` and ``--error-cap`` ask what a better 2D answer would buy: the
 lifting network reads the label's 2D pose plus G times the 2D answer's error,
@@ -94,6 +97,13 @@ def paired(model: np.ndarray, baseline: np.ndarray) -> dict[str, float]:
     error and the share of samples where the model's error is lower."""
     c = paired_comparison(model, baseline)
     return {"mean_diff": c["mean_difference"], "se": c["standard_error"], "won": c["share_won"]}
+
+
+def paired_top1(poses: np.ndarray, baseline: np.ndarray, gt: np.ndarray) -> dict[str, dict[str, float]]:
+    """The top-1 of hypotheses ``poses`` against that of ``baseline`` ((N, T, 14, 3) mm each; gt (N, 14, 3)
+    mm), sample by sample: {"pa", "pelvis"}: ``paired`` (negative: ``poses`` better)."""
+    ours, theirs = hypothesis_errors(poses[:, :1], gt), hypothesis_errors(baseline[:, :1], gt)
+    return {k: paired(ours[k][:, 0], theirs[k][:, 0]) for k in ("pa", "pelvis")}
 
 
 def upright_pose(mocap: list[tuple[str, Path]]) -> np.ndarray:
@@ -179,6 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--error-gain", type=float, default=1.0,
                    help="the lifting network reads the label's 2D plus this times the 2D answer's error")
     p.add_argument("--error-cap", type=float, help="each joint's 2D error then clipped to this (px)")
+    p.add_argument("--against", type=Path, help="another lifter, compared sample by sample")
     p.add_argument("--json", type=Path)
     return p
 
@@ -201,6 +212,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     results[0]["bone_ratio"] = limb_report(material["net_3d"], gt)
     if args.lifter is not None:
         net, _ = load_lifter(args.lifter)
+        against = None if args.against is None else load_lifter(args.against)[0]
         lengths = library_segment_lengths(args.mocap) if args.retarget else None
         label_2d = material["pose_2d"]
         lifted_input = dict(material, net_2d=scaled_2d_error(material["net_2d"], label_2d, args.error_gain,
@@ -208,18 +220,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"the lifting network reads a 2D pose "
               f"{np.linalg.norm(lifted_input['net_2d'] - label_2d, axis=-1).mean():.2f} px from the label's")
         for alpha in args.alpha:
-            answers = lifted_answers(net, lifted_input, means_3d, alpha, args.tie_xy, lengths=lengths,
-                                     mean_top1=args.mean_top1)
+            answers, *others = [lifted_answers(n, lifted_input, means_3d, alpha, args.tie_xy, lengths=lengths,
+                                               mean_top1=args.mean_top1) for n in (net, against) if n is not None]
             name = (f"lifted alpha {alpha}{' tie-xy' if args.tie_xy else ''}"
                     f"{' mean-top1' if args.mean_top1 else ''}{' retargeted' if args.retarget else ''}")
             results.append(score(name, answers["poses_3d"], material, fixed))
             results[-1]["bone_ratio"] = limb_report(answers["poses_3d"], gt)
-            results[-1]["paired_vs_model_pa"] = paired(
-                hypothesis_errors(answers["poses_3d"][:, :1], gt)["pa"][:, 0],
-                hypothesis_errors(material["net_3d"][:, :1].astype(np.float64), gt)["pa"][:, 0])
+            results[-1]["paired_vs_model_pa"] = paired_top1(answers["poses_3d"], material["net_3d"].astype(np.float64),
+                                                            gt)["pa"]
             proj = np.linalg.norm(answers["poses_2d"][:, 0] - lifted_input["net_2d"], axis=-1).mean()
             print(f"    top-1 fitted projection vs the 2D answer: {proj:.2f} px; bones {results[-1]['bone_ratio']}"
                   f"; vs model {results[-1]['paired_vs_model_pa']}")
+            if others:
+                results[-1]["paired_vs_against"] = paired_top1(answers["poses_3d"], others[0]["poses_3d"], gt)
+                print(f"    against {args.against}, top-1, sample by sample: " + "; ".join(
+                    f"{k} {v['mean_diff']:+.2f} ± {v['se']:.2f} mm, lower on {v['won']:.1%}"
+                    for k, v in results[-1]["paired_vs_against"].items()))
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     return 0

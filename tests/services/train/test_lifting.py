@@ -10,7 +10,7 @@ from services.train.lifting import (RETARGET_CHAIN, RETARGET_SEGMENTS, LiftNet, 
                                     normalise_2d, normalise_anchor, posterior_mean_top1, procrustes_error,
                                     retarget_bones)
 from services.train.lifting_data import MATERIAL_KEYS, material_from_shards, material_photos, photo_ids, subset_index
-from services.train.lifting_eval import paired, pelvis_mpjpe, scaled_2d_error, summarise
+from services.train.lifting_eval import paired, paired_top1, pelvis_mpjpe, scaled_2d_error, summarise
 from services.train.lifting_train import (Batches, class_fit_costs, load_lifter, load_materials, loss_terms,
                                           save_lifter, train)
 from services.train.graph import ExportGraph
@@ -195,6 +195,20 @@ def test_scaled_2d_error_by_hand():
     # A cap shortens an error along its own direction and leaves shorter ones (and exact joints) as they are.
     np.testing.assert_allclose(scaled_2d_error(answer, label, gain=2.0, cap_px=5.0)[0, 3], [103.0, 104.0])
     np.testing.assert_allclose(scaled_2d_error(answer, label, gain=2.0, cap_px=20.0), doubled)
+
+
+def test_paired_top1_by_hand():
+    rng = np.random.default_rng(0)
+    gt = rng.normal(0, 300, (3, 14, 3))
+    ours = np.repeat(gt[:, None], 2, axis=1)
+    ours[:, 1] += 50.0  # only the top-1 counts
+    same = paired_top1(ours, ours, gt)
+    assert same["pa"]["mean_diff"] == same["pelvis"]["mean_diff"] == 0.0 and same["pa"]["won"] == 0.0
+    theirs = ours.copy()
+    theirs[:, 0, 0, 0] += 14.0  # one joint 14 mm off: 1 mm of pelvis-centred error, and some PA error
+    out = paired_top1(ours, theirs, gt)
+    assert out["pelvis"]["mean_diff"] == pytest.approx(-1.0) and out["pelvis"]["se"] == pytest.approx(0.0, abs=1e-9)
+    assert out["pa"]["mean_diff"] < 0 and out["pa"]["won"] == 1.0 and out["pelvis"]["won"] == 1.0
 
 
 def test_posterior_mean_top1_by_hand():
