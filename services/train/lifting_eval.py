@@ -37,6 +37,7 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -219,9 +220,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                                                              args.error_cap))
         print(f"the lifting network reads a 2D pose "
               f"{np.linalg.norm(lifted_input['net_2d'] - label_2d, axis=-1).mean():.2f} px from the label's")
+        answer = partial(lifted_answers, material=lifted_input, means_3d=means_3d, tie_xy=args.tie_xy,
+                         lengths=lengths, mean_top1=args.mean_top1)
         for alpha in args.alpha:
-            answers, *others = [lifted_answers(n, lifted_input, means_3d, alpha, args.tie_xy, lengths=lengths,
-                                               mean_top1=args.mean_top1) for n in (net, against) if n is not None]
+            answers = answer(net, alpha=alpha)
             name = (f"lifted alpha {alpha}{' tie-xy' if args.tie_xy else ''}"
                     f"{' mean-top1' if args.mean_top1 else ''}{' retargeted' if args.retarget else ''}")
             results.append(score(name, answers["poses_3d"], material, fixed))
@@ -231,8 +233,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             proj = np.linalg.norm(answers["poses_2d"][:, 0] - lifted_input["net_2d"], axis=-1).mean()
             print(f"    top-1 fitted projection vs the 2D answer: {proj:.2f} px; bones {results[-1]['bone_ratio']}"
                   f"; vs model {results[-1]['paired_vs_model_pa']}")
-            if others:
-                results[-1]["paired_vs_against"] = paired_top1(answers["poses_3d"], others[0]["poses_3d"], gt)
+            if against is not None:
+                results[-1]["paired_vs_against"] = paired_top1(answers["poses_3d"],
+                                                               answer(against, alpha=alpha)["poses_3d"], gt)
                 print(f"    against {args.against}, top-1, sample by sample: " + "; ".join(
                     f"{k} {v['mean_diff']:+.2f} ± {v['se']:.2f} mm, lower on {v['won']:.1%}"
                     for k, v in results[-1]["paired_vs_against"].items()))
