@@ -243,6 +243,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     arrays = collect(args.model, args.mocap, args.images, photos, args.num_poses, args.seed, args.pool_photos,
                      disguise=args.disguise_photos)
     arrays["photos_sha256"] = np.array(hashlib.sha256("\n".join(sorted(photos)).encode()).hexdigest())
+    arrays["disguised"] = np.array(args.disguise_photos)
     save_npz(args.out, arrays)
     print(f"wrote {len(arrays['pose_3d'])} samples to {args.out}")
     return 0

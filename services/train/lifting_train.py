@@ -159,8 +159,9 @@ def load_material(path: str | os.PathLike) -> dict[str, np.ndarray]:
 def load_materials(paths: Sequence[str | os.PathLike]) -> dict[str, np.ndarray]:
     """The samples of several material files, one after another; they must come from one model version.
 
-    A file's scalars (its model version, the hash of its photo list) are kept as they are when the
-    files agree, else as the (files,) array of each file's."""
+    A file's scalars (its model version, the hash of its photo list, whether its photos were disguised)
+    are kept as they are when the files agree, else as the (files,) array of each file's; a key that
+    some file lacks is left out."""
     parts = [load_material(p) for p in paths]
     versions = {str(m["model_version"]) for m in parts}
     if len(versions) != 1:
@@ -171,7 +172,7 @@ def load_materials(paths: Sequence[str | os.PathLike]) -> dict[str, np.ndarray]:
         if values[0].ndim:
             return np.concatenate(values)
         return values[0] if len({v.item() for v in values}) == 1 else np.stack(values)
-    return {k: joined(k) for k in parts[0]}
+    return {k: joined(k) for k in parts[0] if all(k in m for m in parts)}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -213,7 +214,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     net = train(batches, args.steps, args.lr, args.batch_size, args.bone_weight, seed=args.seed,
                 width=args.width, blocks=args.blocks, dropout=args.dropout)
     save_lifter(net, args.out, {"args": {k: str(v) for k, v in vars(args).items()},
-                                "model_version": str(material["model_version"])})
+                                "model_version": str(material["model_version"]),
+                                "material_disguised": str(material.get("disguised", "not recorded"))})
     print(f"wrote {args.out}")
     return 0
 

@@ -316,6 +316,12 @@ def test_material_files_are_read_one_after_another_from_one_model_version(tmp_pa
     assert str(both["model_version"]) == "v1" and both["photos_sha256"].tolist() == ["a", "b"]
     with pytest.raises(SystemExit, match="several model versions"):
         load_materials([tmp_path / "a.npz", tmp_path / "c.npz"])
+    # A key that one file lacks (an older file: no "disguised") is left out, not a KeyError.
+    np.savez(tmp_path / "d.npz", pose_2d=np.zeros((1, 14, 2), np.float32), model_version=np.array("v1"),
+             photos_sha256=np.array("d"), disguised=np.array(True))
+    mixed = load_materials([tmp_path / "d.npz", tmp_path / "a.npz"])
+    assert "disguised" not in mixed and mixed["pose_2d"].shape == (3, 14, 2)
+    assert bool(load_materials([tmp_path / "d.npz"])["disguised"])
 
 
 def test_material_from_shards_keeps_each_label_beside_the_model_s_answer(tmp_path):
