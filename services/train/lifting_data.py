@@ -115,9 +115,12 @@ def material_photos(images: list[tuple[str, Path]], exclude: set[str], lifted_sp
     "exclude", "only" or "keep"; ``lifted_split_ids``)."""
     if include is not None:
         return [i for i in photo_ids(images, None) if i in include]
+    if lifted_split == "keep":
+        return photo_ids(images, exclude)
     split = lifted_split_ids(images, exclude)
-    photos = photo_ids(images, exclude | split if lifted_split == "exclude" else exclude)
-    return [i for i in photos if i in split] if lifted_split == "only" else photos
+    if lifted_split == "only":
+        return [i for i in photo_ids(images, exclude) if i in split]
+    return photo_ids(images, exclude | split)
 
 
 def subset_index(images: list[tuple[str, Path]], photos: list[str], keep: np.ndarray,

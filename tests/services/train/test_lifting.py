@@ -20,9 +20,10 @@ from shared.camera import weak_perspective_fit
 from shared.modelcard import INPUT_NAME, OUTPUT_NAMES
 from shared.pose3d import segment_lengths
 from shared.skeleton import JOINT_INDEX, TORSO_JOINTS
-from shared.sources import base_id
+from shared.sources import base_id, read_id_list
 from scripts.fixture_model import build_model_dir
 from tests.services.synth.heldout_support import LSP_FIXTURE, build_tiny_heldout
+from tests.support import REPO
 
 
 def _pose(seed=0, n=None):
@@ -305,6 +306,15 @@ def test_material_photos_are_the_listed_ones_or_all_but_the_excluded_in_pool_ord
     assert material_photos(images, {every[1]}) == [every[0], *every[2:]]
     # Listed photos are taken even where they would be excluded, and in pool order, not the list's.
     assert material_photos(images, {every[1]}, include={every[5], every[1], "lsp/absent"}) == [every[1], every[5]]
+
+
+def test_the_lifted_split_s_photos_are_either_left_out_or_the_only_ones(shared_data):
+    images = [("lsp", shared_data / "lspet")]
+    held_out = read_id_list(REPO / "recipes" / "default" / "val_ids.json")
+    only = material_photos(images, held_out, "only")
+    rest = material_photos(images, held_out, "exclude")
+    assert only and rest and not set(only) & set(rest)
+    assert sorted(only + rest) == sorted(photo_ids(images, held_out)) and not held_out & set(only + rest)
 
 
 def test_material_files_are_read_one_after_another_from_one_model_version(tmp_path):
