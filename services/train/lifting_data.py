@@ -221,8 +221,8 @@ def build_parser() -> argparse.ArgumentParser:
     photos = p.add_mutually_exclusive_group()
     photos.add_argument("--exclude-ids", type=Path)
     photos.add_argument("--include-ids", type=Path, help="render from these photos only (no --lifted-split)")
-    p.add_argument("--lifted-split", choices=("exclude", "only", "keep"), default="exclude",
-                   help="the photos of the lifted validation split: left out, the only ones, or kept")
+    p.add_argument("--lifted-split", choices=("exclude", "only", "keep"),
+                   help="the photos of the lifted validation split: left out (the default), the only ones, or kept")
     p.add_argument("--pool-photos", type=int, default=None, help="render each chunk from this many photos")
     p.add_argument("--disguise-photos", action="store_true",
                    help="change each photo's colours and sharpness first, so that the model errs as on new photos")
@@ -233,15 +233,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.include_ids is not None and args.lifted_split is not None:
+        parser.error("--include-ids names the photos itself: give no --lifted-split with it")
+    lifted_split = args.lifted_split or "exclude"
     if args.shards is not None:  # a finished shard folder (a validation shard, say): the model's answers only
         save_npz(args.out, material_from_shards(args.model, args.shards))
         print(f"wrote the answers on {args.shards} to {args.out}")
         return 0
     include = None if args.include_ids is None else set(read_id_list(args.include_ids))
     exclude = set() if args.exclude_ids is None else set(read_id_list(args.exclude_ids))
-    photos = material_photos(args.images, exclude, args.lifted_split, include)
-    which = f"those of {args.include_ids}" if include is not None else f"lifted validation split: {args.lifted_split}"
+    photos = material_photos(args.images, exclude, lifted_split, include)
+    which = f"those of {args.include_ids}" if include is not None else f"lifted validation split: {lifted_split}"
     print(f"rendering from {len(photos)} photos ({which})", flush=True)
     arrays = collect(args.model, args.mocap, args.images, photos, args.num_poses, args.seed, args.pool_photos,
                      disguise=args.disguise_photos)

@@ -9,7 +9,8 @@ from services.train.lifted_graph import LiftedGraph
 from services.train.lifting import (RETARGET_CHAIN, RETARGET_SEGMENTS, LiftNet, bone_lengths, fit_projection, lift,
                                     normalise_2d, normalise_anchor, posterior_mean_top1, procrustes_error,
                                     retarget_bones)
-from services.train.lifting_data import MATERIAL_KEYS, material_from_shards, material_photos, photo_ids, subset_index
+from services.train.lifting_data import (MATERIAL_KEYS, main as lifting_data_main, material_from_shards, material_photos,
+                                         photo_ids, subset_index)
 from services.train.lifting_eval import paired, paired_top1, pelvis_mpjpe, scaled_2d_error, summarise
 from services.train.lifting_train import (Batches, class_fit_costs, load_lifter, load_materials, loss_terms,
                                           save_lifter, train)
@@ -306,6 +307,14 @@ def test_material_photos_are_the_listed_ones_or_all_but_the_excluded_in_pool_ord
     assert material_photos(images, {every[1]}) == [every[0], *every[2:]]
     # Listed photos are taken even where they would be excluded, and in pool order, not the list's.
     assert material_photos(images, {every[1]}, include={every[5], every[1], "lsp/absent"}) == [every[1], every[5]]
+
+
+def test_listed_photos_and_a_lifted_split_are_refused_together(tmp_path, capsys):
+    with pytest.raises(SystemExit) as stop:
+        lifting_data_main(["--model", str(tmp_path), "--images", f"lsp:{LSP_FIXTURE}", "--include-ids",
+                           str(tmp_path / "ids.json"), "--lifted-split", "only", "--out", str(tmp_path / "m.npz")])
+    assert stop.value.code == 2 and "give no --lifted-split" in capsys.readouterr().err
+    assert not (tmp_path / "m.npz").exists()
 
 
 def test_the_lifted_split_s_photos_are_either_left_out_or_the_only_ones(shared_data):
